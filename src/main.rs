@@ -1,0 +1,41 @@
+//! `hlcf`: hybrid late-cascade fusion of LiDAR and stereo RGB 3D detection.
+
+use clap::{Parser, Subcommand};
+
+mod eval_cmd;
+mod fuse_cmd;
+mod info_cmd;
+mod viz;
+
+#[derive(Parser)]
+#[command(name = "hlcf", version, about = "Hybrid late-cascade fusion of LiDAR and stereo RGB for 3D object detection")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// What a frame holds: point count, image sizes, objects by class.
+    Info(info_cmd::Args),
+    /// Draw a frame: the left image with projected 3D boxes above a bird's-eye view.
+    Viz(viz::Args),
+    /// KITTI evaluation, identical to the official devkit (R11 and R40).
+    Eval(eval_cmd::Args),
+    /// Fuse any LiDAR detector's 3D boxes with any RGB detector's 2D boxes.
+    Fuse(fuse_cmd::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let res = match cli.command {
+        Command::Info(a) => info_cmd::run(a),
+        Command::Viz(a) => viz::run(a),
+        Command::Eval(a) => eval_cmd::run(a),
+        Command::Fuse(a) => fuse_cmd::run(a),
+    };
+    if let Err(e) = res {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
