@@ -1,1 +1,19 @@
-pub fn placeholder() {}
+//! Hybrid late-cascade fusion on any detector's outputs (no network weights needed).
+//!
+//! - [`matching`]: Bbox Matching of projected 3D boxes with 2D boxes of each view.
+//! - [`recovery`]: Detection Recovery from stereo frustums of unmatched 2D boxes.
+//! - [`semantic`]: Semantic Fusion, the probabilistic ensemble of labels and scores.
+//! - [`pipeline`]: the three steps on one frame, switchable one by one (the paper's ablations).
+//!
+//! Every threshold lives in [`config::FusionConfig`]. Fusion knows nothing of Burn: points go
+//! through the [`point_ops::PointOps`] trait and boxes are regressed by a [`localizer::Localizer`],
+//! both implemented on the CPU here and on the GPU by the models crate.
+
+pub mod assign;
+pub mod config;
+pub mod localizer;
+pub mod matching;
+pub mod pipeline;
+pub mod point_ops;
+pub mod recovery;
+pub mod semantic;

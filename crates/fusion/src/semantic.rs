@@ -1,0 +1,1 @@
+//! (owned by the matching/semantic engineer; being written)
