@@ -41,9 +41,10 @@ pub fn run(args: Args) -> Result<()> {
             println!("label_2     {} objects: {}", objs.len(), list.join(", "));
             for o in objs.iter().filter(|o| o.class().is_some()) {
                 let b = o.box3d(&calib);
+                let side = if b.y >= 0.0 { "left" } else { "right" };
                 println!(
-                    "  {:<10} {:>5.1} m ahead, {:>5.1} m left, {:.2}x{:.2}x{:.2} m, occluded {}, truncated {:.2}",
-                    o.kind, b.x, b.y, b.l, b.w, b.h, o.occluded, o.truncated
+                    "  {:<10} {:>5.1} m ahead, {:>4.1} m {side:<5}  l w h {:.2} {:.2} {:.2} m, occluded {}, truncated {:.2}, 2D box height {:.0} px",
+                    o.kind, b.x, b.y.abs(), b.l, b.w, b.h, o.occluded, o.truncated, o.bbox.height()
                 );
             }
         }
