@@ -27,6 +27,12 @@ enum Command {
 }
 
 fn main() {
+    // Die quietly on a closed pipe (`hlcf info ... | head`) instead of panicking on print.
+    #[cfg(unix)]
+    // SAFETY: called first thing, before any other thread exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     let res = match cli.command {
         Command::Info(a) => info_cmd::run(a),
