@@ -10,6 +10,7 @@ mod points;
 mod split;
 mod calib;
 mod det2d;
+pub mod eval;
 
 pub use calib::{parse_calib, read_calib};
 pub use det2d::{read_det2d_lines, Det2dFrame};
