@@ -1,8 +1,438 @@
-//! Placeholder until the subcommand lands (its issue owns this file).
+//! `hlcf fuse`: fuse any LiDAR detector's 3D boxes with any RGB detector's 2D boxes, read from
+//! files (the paper's plug-in claim; no network weights needed).
+//!
+//! Inputs per frame of the split: `--lidar DIR/<id>.txt` (KITTI result files, 16 columns),
+//! `--rgb-left` and optionally `--rgb-right` (a folder of KITTI-format files whose 3D fields are
+//! placeholders, score last; or one file in Frustum PointNets' one-line format), the calibration
+//! and (for Detection Recovery) `velodyne/<id>.bin` of `--data`.
+//!
+//! Behaviour, documented for users:
+//! - A frame missing from an input has no detections from it (counted in the summary).
+//! - Ids in the inputs that are not in the split are ignored (counted in the summary).
+//! - Image size: image_2 / image_3 PNG headers; where image_2 is absent, KITTI's size for the
+//!   recording day recognised by P2's focal length (one notice); unknown focal length: the frame
+//!   fails, naming its calibration file.
+//! - Detection Recovery runs on a frame only with right-image detections and a point cloud.
+//! - A frame that fails (unreadable or malformed file: the error names file:line) is reported and
+//!   skipped (no output file), the others go on; the exit status is non-zero at the end if any
+//!   frame failed, and `summary.json` lists the failures.
+//! - LiDAR boxes that pass through keep their input line (2D box, alpha, truncation...) with the
+//!   fused class and score; recovered boxes get the projection into image_2 as their 2D box.
+
+use anyhow::{bail, Context, Result};
+use fusion::config::{FusionConfig, ScoreMap};
+use fusion::localizer::GeometricBaseline;
+use fusion::pipeline::{fuse_frame, FrameInput, FrameStats, Origin};
+use fusion::point_ops::CpuPointOps;
+use geometry::{Calib, Det2d, Det3d, ImageSize, View};
+use indicatif::{ProgressBar, ProgressStyle};
+use kitti::{KittiRoot, Object, ScoreColumn};
+use serde_json::json;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// KITTI object root (the folder holding training/, or training/ itself): calib/, and where
+    /// present image_2/, image_3/ (sizes) and velodyne/ (recovery).
+    #[arg(long)]
+    data: PathBuf,
+    /// Folder of the LiDAR detector's KITTI result files, <id>.txt, 16 columns.
+    #[arg(long)]
+    lidar: PathBuf,
+    /// Left-image 2D detections: a folder of KITTI-format files (<id>.txt, score last) or one
+    /// file of lines `<image path> <class id> <score> <xmin> <ymin> <xmax> <ymax>`.
+    #[arg(long)]
+    rgb_left: PathBuf,
+    /// Right-image 2D detections, same formats (needed for matching in image_3 and recovery).
+    #[arg(long)]
+    rgb_right: Option<PathBuf>,
+    /// Output folder for the fused KITTI result files and summary.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// Fusion configuration (TOML); keys not given keep the defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a configuration key, e.g. `--set matching.unmatched=remove`,
+    /// `--set rgb.score_thresholds=[0.4,0.4,0.7]`, `--set modules.semantic=false` (repeatable,
+    /// applied after --config).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// The paper's rules for unmatched LiDAR boxes (`matching.unmatched = "remove"`), applied
+    /// before --set.
+    #[arg(long)]
+    paper: bool,
+    /// ImageSets file of the frames to fuse; default: every frame of calib/.
+    #[arg(long)]
+    split: Option<PathBuf>,
+    /// The 2D box written for LiDAR boxes: `input` (the LiDAR result file's own: the line passes
+    /// through with the fused class and score), `projected` (the 3D box's clamped projection into
+    /// image_2, as for recovered boxes), `rgb` (the matched left 2D detection's box where there is
+    /// one, else projected). Note that KITTI's evaluation uses the 2D box height for the
+    /// difficulty of detections in every metric, so `rgb` moves 3D/BEV AP too.
+    #[arg(long, value_enum, default_value_t = BboxOut::Input)]
+    bbox: BboxOut,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("this subcommand is not built yet")
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum BboxOut {
+    Projected,
+    Input,
+    Rgb,
+}
+
+/// 2D detections of one view: a folder of per-frame files, or all frames read from one file.
+enum Rgb {
+    Dir(PathBuf),
+    Lines(BTreeMap<String, Vec<Det2d>>),
+}
+
+impl Rgb {
+    fn open(path: &Path) -> Result<Rgb> {
+        if path.is_dir() {
+            Ok(Rgb::Dir(path.to_path_buf()))
+        } else if path.is_file() {
+            Ok(Rgb::Lines(kitti::read_det2d_lines(path)?))
+        } else {
+            bail!("{}: no such file or folder", path.display())
+        }
+    }
+
+    /// The frame's detections, `None` when the input has none for it.
+    fn frame(&self, id: &str) -> Result<Option<Vec<Det2d>>> {
+        match self {
+            Rgb::Lines(m) => Ok(m.get(id).cloned()),
+            Rgb::Dir(d) => {
+                let p = d.join(format!("{id}.txt"));
+                if !p.exists() {
+                    return Ok(None);
+                }
+                let objs = kitti::read_objects(&p, ScoreColumn::Required)?;
+                Ok(Some(
+                    objs.iter()
+                        .filter_map(|o| Some(Det2d { bbox: o.bbox, class: o.class()?, score: o.score.unwrap_or(1.0) }))
+                        .collect(),
+                ))
+            }
+        }
+    }
+
+    fn ids(&self) -> Result<BTreeSet<String>> {
+        match self {
+            Rgb::Lines(m) => Ok(m.keys().cloned().collect()),
+            Rgb::Dir(d) => txt_ids(d),
+        }
+    }
+}
+
+fn txt_ids(dir: &Path) -> Result<BTreeSet<String>> {
+    let rd = std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))?;
+    Ok(rd
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let p = e.path();
+            (p.extension()? == "txt").then(|| p.file_stem().map(|s| s.to_string_lossy().into_owned()))?
+        })
+        .collect())
+}
+
+/// KITTI's image_2 size per recording day, recognised by P2's focal length.
+const SIZE_BY_FOCAL: [(f64, u32, u32); 4] =
+    [(721.5377, 1242, 375), (707.0493, 1224, 370), (718.3351, 1238, 374), (718.856, 1241, 376)];
+
+fn size_from_focal(calib: &Calib) -> Option<ImageSize> {
+    let f = calib.p_of(View::Left)[(0, 0)];
+    SIZE_BY_FOCAL.iter().find(|(ff, _, _)| (f - ff).abs() < 1e-3).map(|&(_, w, h)| ImageSize::new(w, h))
+}
+
+struct Loaded {
+    calib: Calib,
+    left_size: ImageSize,
+    right_size: Option<ImageSize>,
+    size_from_focal: bool,
+    objects: Vec<Object>,
+    /// Per 3D detection: its object's index.
+    det_obj: Vec<usize>,
+    lidar: Vec<Det3d>,
+    left: Option<Vec<Det2d>>,
+    right: Option<Vec<Det2d>>,
+    points: Option<Vec<[f32; 4]>>,
+    lidar_missing: bool,
+}
+
+struct Ctx<'a> {
+    root: &'a KittiRoot,
+    args: &'a Args,
+    cfg: &'a FusionConfig,
+    left: &'a Rgb,
+    right: Option<&'a Rgb>,
+}
+
+fn load(ctx: &Ctx, id: &str) -> Result<Loaded> {
+    let root = ctx.root;
+    let calib_path = root.path("calib", id, "txt");
+    let calib = root.calib(id)?;
+    let img2 = root.path("image_2", id, "png");
+    let (left_size, from_focal) = if img2.exists() {
+        (root.left_size(id)?, false)
+    } else {
+        let s = size_from_focal(&calib).ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: no {} and P2's focal length {} is not one of KITTI's (721.5377, 707.0493, 718.3351, 718.856): cannot tell the image size",
+                calib_path.display(),
+                img2.display(),
+                calib.p_of(View::Left)[(0, 0)]
+            )
+        })?;
+        (s, true)
+    };
+    let right_size = root.right_size(id)?;
+
+    let lidar_path = ctx.args.lidar.join(format!("{id}.txt"));
+    let lidar_missing = !lidar_path.exists();
+    let objects = if lidar_missing { Vec::new() } else { kitti::read_objects(&lidar_path, ScoreColumn::Required)? };
+    let mut lidar = Vec::with_capacity(objects.len());
+    let mut det_obj = Vec::with_capacity(objects.len());
+    for (k, o) in objects.iter().enumerate() {
+        if let Some(d) = o.det3d(&calib) {
+            lidar.push(d);
+            det_obj.push(k);
+        }
+    }
+    let left = ctx.left.frame(id)?;
+    let right = match ctx.right {
+        Some(r) => r.frame(id)?,
+        None => None,
+    };
+    let velo = root.path("velodyne", id, "bin");
+    let points = if ctx.cfg.modules.recovery && ctx.right.is_some() && velo.exists() {
+        let p = root.points(id)?;
+        let p = kitti::range_filter(&p, &kitti::POINT_CLOUD_RANGE);
+        Some(kitti::fov_filter(&p, &calib, left_size))
+    } else {
+        None
+    };
+    Ok(Loaded { calib, left_size, right_size, size_from_focal: from_focal, objects, det_obj, lidar, left, right, points, lidar_missing })
+}
+
+/// Fill `score_min` / `score_max` of `min_max` score maps from the whole set.
+fn fill_min_max(cfg: &mut FusionConfig, ctx_ids: &[String], args: &Args, left: &Rgb, right: Option<&Rgb>) -> Result<Vec<String>> {
+    let mut notes = Vec::new();
+    let range = |v: &mut dyn Iterator<Item = f64>| -> Option<(f64, f64)> {
+        v.fold(None, |acc, s| match acc {
+            None => Some((s, s)),
+            Some((lo, hi)) => Some((lo.min(s), hi.max(s))),
+        })
+    };
+    if cfg.lidar.score_map == ScoreMap::MinMax && (cfg.lidar.score_min.is_none() || cfg.lidar.score_max.is_none()) {
+        let mut scores = Vec::new();
+        for id in ctx_ids {
+            let p = args.lidar.join(format!("{id}.txt"));
+            if p.exists() {
+                // Malformed files fail their frame later; here they only do not count.
+                if let Ok(objs) = kitti::read_objects(&p, ScoreColumn::Required) {
+                    scores.extend(objs.iter().filter(|o| o.class().is_some()).filter_map(|o| o.score));
+                }
+            }
+        }
+        if let Some((lo, hi)) = range(&mut scores.into_iter()) {
+            cfg.lidar.score_min.get_or_insert(lo);
+            cfg.lidar.score_max.get_or_insert(hi);
+            notes.push(format!("lidar min_max score range from the set: [{lo}, {hi}]"));
+        }
+    }
+    if cfg.rgb.score_map == ScoreMap::MinMax && (cfg.rgb.score_min.is_none() || cfg.rgb.score_max.is_none()) {
+        let mut scores = Vec::new();
+        for id in ctx_ids {
+            for v in std::iter::once(left).chain(right) {
+                if let Ok(Some(d)) = v.frame(id) {
+                    scores.extend(d.iter().map(|d| d.score));
+                }
+            }
+        }
+        if let Some((lo, hi)) = range(&mut scores.into_iter()) {
+            cfg.rgb.score_min.get_or_insert(lo);
+            cfg.rgb.score_max.get_or_insert(hi);
+            notes.push(format!("rgb min_max score range from the set: [{lo}, {hi}]"));
+        }
+    }
+    Ok(notes)
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let mut cfg = match &args.config {
+        Some(p) => FusionConfig::from_file(p)?,
+        None => FusionConfig::default(),
+    };
+    if args.paper {
+        cfg.matching.unmatched = fusion::config::Unmatched::Remove;
+    }
+    for s in &args.set {
+        cfg.set(s)?;
+    }
+    if args.print_config {
+        print!("{}", cfg.to_toml_string());
+        return Ok(());
+    }
+    let root = KittiRoot::new(&args.data)?;
+    if !args.lidar.is_dir() {
+        bail!("{}: --lidar must be a folder of <id>.txt result files", args.lidar.display());
+    }
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    };
+    for input in [Some(&args.lidar), Some(&args.rgb_left), args.rgb_right.as_ref()].into_iter().flatten() {
+        if same(input, &args.out) {
+            bail!("--out {} is an input folder: refusing to overwrite inputs", args.out.display());
+        }
+    }
+    let left = Rgb::open(&args.rgb_left)?;
+    let right = args.rgb_right.as_deref().map(Rgb::open).transpose()?;
+    let ids = match &args.split {
+        Some(s) => kitti::read_split(s)?,
+        None => root.frame_ids()?,
+    };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
+
+    // Ids of the inputs that are not in the split.
+    let split_set: BTreeSet<&str> = ids.iter().map(|s| s.as_str()).collect();
+    let outside = |set: BTreeSet<String>| set.iter().filter(|i| !split_set.contains(i.as_str())).count();
+    let ignored_lidar = outside(txt_ids(&args.lidar)?);
+    let ignored_left = outside(left.ids()?);
+    let ignored_right = right.as_ref().map(|r| r.ids()).transpose()?.map_or(0, outside);
+
+    let mut notices = fill_min_max(&mut cfg, &ids, &args, &left, right.as_ref())?;
+    for n in &notices {
+        eprintln!("notice: {n}");
+    }
+    let ctx = Ctx { root: &root, args: &args, cfg: &cfg, left: &left, right: right.as_ref() };
+    let ops = CpuPointOps;
+    let loc = GeometricBaseline::default();
+
+    let pb = ProgressBar::new(ids.len() as u64);
+    pb.set_style(
+        ProgressStyle::with_template("fuse {bar:40} {pos}/{len} frames [{elapsed_precise} < {eta_precise}] {msg}")
+            .expect("valid template"),
+    );
+    let mut total = FrameStats::default();
+    let mut per_frame = Vec::with_capacity(ids.len());
+    let mut failed: Vec<serde_json::Value> = Vec::new();
+    let (mut miss_lidar, mut miss_left, mut miss_right) = (0usize, 0usize, 0usize);
+    let mut size_notice = false;
+    let mut recovery_runs: BTreeMap<String, usize> = BTreeMap::new();
+    for id in &ids {
+        pb.inc(1);
+        let res = (|| -> Result<FrameStats> {
+            let fr = load(&ctx, id)?;
+            if fr.size_from_focal && !size_notice {
+                size_notice = true;
+                let n = format!(
+                    "no image_2 in {}: image sizes from P2's focal length (KITTI's size per recording day)",
+                    root.split_dir.display()
+                );
+                pb.suspend(|| eprintln!("notice: {n}"));
+                notices.push(n);
+            }
+            miss_lidar += fr.lidar_missing as usize;
+            miss_left += fr.left.is_none() as usize;
+            miss_right += (ctx.right.is_some() && fr.right.is_none()) as usize;
+            let input = FrameInput {
+                calib: &fr.calib,
+                left_size: fr.left_size,
+                right_size: fr.right_size,
+                lidar: &fr.lidar,
+                left: fr.left.as_deref().unwrap_or(&[]),
+                // A right input without this frame: no right detections (matching in image_3
+                // still counts the view; recovery finds nothing to pair).
+                right: ctx.right.map(|_| fr.right.as_deref().unwrap_or(&[])),
+                points: fr.points.as_deref(),
+            };
+            let out = fuse_frame(&input, &cfg, &ops, &loc);
+            let objects: Vec<Object> = out
+                .dets
+                .iter()
+                .map(|f| match f.origin {
+                    Origin::Lidar { index, left, .. } => {
+                        let mut o = fr.objects[fr.det_obj[index]].clone();
+                        o.kind = f.det.class.name().to_string();
+                        o.score = Some(f.det.score);
+                        let projected = || fr.calib.project_box(View::Left, &f.det.bbox, fr.left_size);
+                        match args.bbox {
+                            BboxOut::Input => {}
+                            BboxOut::Projected => o.bbox = projected().unwrap_or(o.bbox),
+                            BboxOut::Rgb => {
+                                let l = fr.left.as_deref().unwrap_or(&[]);
+                                o.bbox = match left {
+                                    Some(k) => l[k].bbox.clamp(fr.left_size.w(), fr.left_size.h()),
+                                    None => projected().unwrap_or(o.bbox),
+                                }
+                            }
+                        }
+                        o
+                    }
+                    Origin::Recovered => kitti::object_from_det3d(&f.det, &fr.calib, fr.left_size),
+                })
+                .collect();
+            kitti::write_objects_atomic(&args.out.join(format!("{id}.txt")), &objects)?;
+            Ok(out.stats)
+        })();
+        match res {
+            Ok(st) => {
+                total += &st;
+                *recovery_runs.entry(json!(st.recovery).as_str().unwrap_or("?").to_string()).or_default() += 1;
+                per_frame.push(json!({ "id": id, "stats": st }));
+            }
+            Err(e) => {
+                let msg = format!("{e:#}");
+                pb.suspend(|| eprintln!("error: frame {id}: {msg}"));
+                failed.push(json!({ "id": id, "error": msg }));
+            }
+        }
+    }
+    pb.finish_and_clear();
+
+    let summary = json!({
+        "frames": ids.len(),
+        "fused": ids.len() - failed.len(),
+        "failed": failed,
+        "missing_in_input": { "lidar": miss_lidar, "rgb_left": miss_left, "rgb_right": miss_right },
+        "ignored_ids_not_in_split": { "lidar": ignored_lidar, "rgb_left": ignored_left, "rgb_right": ignored_right },
+        "recovery_frames": recovery_runs,
+        "total": total,
+        "notices": notices,
+        "config": cfg.to_toml_string(),
+        "per_frame": per_frame,
+    });
+    let summary_path = args.out.join("summary.json");
+    kitti::write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
+
+    let t = &total;
+    println!("fused {} of {} frames into {}", ids.len() - failed.len(), ids.len(), args.out.display());
+    println!(
+        "  LiDAR boxes {}: below threshold {}, matched {}, unmatched removed {}, unmatched kept (down-weighted) {}, out of view {}; relabelled {}",
+        t.lidar_in, t.lidar_below_threshold, t.lidar_matched, t.lidar_removed, t.lidar_kept_unmatched, t.lidar_out_of_view, t.relabelled
+    );
+    println!(
+        "  2D boxes left {} / right {}: below threshold {}, invalid {}, matched {} / {}, unassigned {} / {}",
+        t.left_in, t.right_in, t.rgb_below_threshold, t.rgb_invalid, t.left_matched, t.right_matched, t.left_unassigned, t.right_unassigned
+    );
+    println!(
+        "  recovery: {} ; pairs {}, frustums kept {}, recovered {}",
+        recovery_runs.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "),
+        t.pairs,
+        t.frustums_kept,
+        t.recovered
+    );
+    println!(
+        "  missing in input (no detections): lidar {miss_lidar}, rgb-left {miss_left}, rgb-right {miss_right}; ids not in the split ignored: lidar {ignored_lidar}, rgb-left {ignored_left}, rgb-right {ignored_right}"
+    );
+    println!("  detections written {}; summary {}", t.out, summary_path.display());
+    if !failed.is_empty() {
+        bail!("{} of {} frames failed (listed above and in {})", failed.len(), ids.len(), summary_path.display());
+    }
+    Ok(())
 }

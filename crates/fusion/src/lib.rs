@@ -3,7 +3,9 @@
 //! - [`matching`]: Bbox Matching of projected 3D boxes with 2D boxes of each view.
 //! - [`recovery`]: Detection Recovery from stereo frustums of unmatched 2D boxes.
 //! - [`semantic`]: Semantic Fusion, the probabilistic ensemble of labels and scores.
-//! - [`pipeline`]: the three steps on one frame, switchable one by one (the paper's ablations).
+//! - [`pipeline`]: the three steps on one frame, switchable one by one (the paper's ablations):
+//!   [`pipeline::fuse_frame`], and [`pipeline::match_and_fuse`] without recovery.
+//! - [`assign`]: rectangular linear sum assignment (Jonker-Volgenant / SciPy's algorithm).
 //!
 //! Every threshold lives in [`config::FusionConfig`]. Fusion knows nothing of Burn: points go
 //! through the [`point_ops::PointOps`] trait and boxes are regressed by a [`localizer::Localizer`],

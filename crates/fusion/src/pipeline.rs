@@ -1,1 +1,297 @@
-//! (owned by the matching/semantic engineer; being written)
+//! The fusion of one frame: score calibration and thresholds -> Bbox Matching -> Detection
+//! Recovery (when right-image detections and points exist) -> Semantic Fusion, each step switchable
+//! ([`crate::config::Modules`]).
+
+use crate::config::{FusionConfig, Unmatched};
+use crate::localizer::Localizer;
+use crate::matching::{match_boxes, LidarStatus, ViewInput};
+use crate::point_ops::PointOps;
+use crate::recovery::{recover, RecoveryInput};
+use crate::semantic::{self, Labelled};
+use geometry::{Calib, Det2d, Det3d, ImageSize, View};
+use serde::Serialize;
+
+/// One frame's inputs. Scores are the detectors' own; the configuration calibrates them.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameInput<'a> {
+    pub calib: &'a Calib,
+    pub left_size: ImageSize,
+    /// Size of image_3; `None`: taken equal to the left size.
+    pub right_size: Option<ImageSize>,
+    pub lidar: &'a [Det3d],
+    pub left: &'a [Det2d],
+    /// Right-image detections; `None` when the RGB detector did not run on image_3.
+    pub right: Option<&'a [Det2d]>,
+    /// Range- and FOV-filtered LiDAR points; `None` when the frame has none (no recovery).
+    pub points: Option<&'a [[f32; 4]]>,
+}
+
+/// Where a fused detection comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum Origin {
+    /// The LiDAR detection of this index in [`FrameInput::lidar`]; `left` / `right`: the index in
+    /// [`FrameInput::left`] / [`FrameInput::right`] of the 2D box matched to it, if any.
+    Lidar { index: usize, left: Option<usize>, right: Option<usize> },
+    /// Recovered from a stereo pair of unmatched 2D boxes.
+    Recovered,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusedDet {
+    pub det: Det3d,
+    pub origin: Origin,
+}
+
+/// What happened in one frame.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct FrameStats {
+    /// LiDAR boxes given.
+    pub lidar_in: usize,
+    /// ... discarded by the per-class LiDAR score threshold, or not finite.
+    pub lidar_below_threshold: usize,
+    /// ... matched in at least one view.
+    pub lidar_matched: usize,
+    /// ... in view but matched in none, and removed.
+    pub lidar_removed: usize,
+    /// ... in view but matched in none, and kept down-weighted (`unmatched = "keep_downweighted"`).
+    pub lidar_kept_unmatched: usize,
+    /// ... in view of no image (dropped).
+    pub lidar_out_of_view: usize,
+    /// ... output (matched, kept, or everything that passed the threshold when matching is off).
+    pub lidar_out: usize,
+    /// Matched boxes whose label Semantic Fusion changed.
+    pub relabelled: usize,
+    /// 2D boxes given, left and right.
+    pub left_in: usize,
+    pub right_in: usize,
+    /// ... discarded by the per-class RGB score threshold.
+    pub rgb_below_threshold: usize,
+    /// ... not finite, or empty once clamped to the image.
+    pub rgb_invalid: usize,
+    /// ... matched to a LiDAR box, per view.
+    pub left_matched: usize,
+    pub right_matched: usize,
+    /// ... left unassigned (input of Detection Recovery), per view.
+    pub left_unassigned: usize,
+    pub right_unassigned: usize,
+    /// Whether Detection Recovery ran, and if not, why.
+    pub recovery: RecoveryRun,
+    /// Stereo pairs formed, frustums kept (> p_min points), boxes recovered.
+    pub pairs: usize,
+    pub frustums_kept: usize,
+    pub recovered: usize,
+    /// Detections output.
+    pub out: usize,
+}
+
+/// Whether Detection Recovery ran on a frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RecoveryRun {
+    Ran,
+    /// `modules.recovery = false`.
+    #[default]
+    Off,
+    /// No right-image detections (none exist for the published 2D sets).
+    NoRightDetections,
+    /// No point cloud for the frame.
+    NoPoints,
+}
+
+impl std::ops::AddAssign<&FrameStats> for FrameStats {
+    fn add_assign(&mut self, o: &FrameStats) {
+        self.lidar_in += o.lidar_in;
+        self.lidar_below_threshold += o.lidar_below_threshold;
+        self.lidar_matched += o.lidar_matched;
+        self.lidar_removed += o.lidar_removed;
+        self.lidar_kept_unmatched += o.lidar_kept_unmatched;
+        self.lidar_out_of_view += o.lidar_out_of_view;
+        self.lidar_out += o.lidar_out;
+        self.relabelled += o.relabelled;
+        self.left_in += o.left_in;
+        self.right_in += o.right_in;
+        self.rgb_below_threshold += o.rgb_below_threshold;
+        self.rgb_invalid += o.rgb_invalid;
+        self.left_matched += o.left_matched;
+        self.right_matched += o.right_matched;
+        self.left_unassigned += o.left_unassigned;
+        self.right_unassigned += o.right_unassigned;
+        self.pairs += o.pairs;
+        self.frustums_kept += o.frustums_kept;
+        self.recovered += o.recovered;
+        self.out += o.out;
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FrameOutput {
+    pub dets: Vec<FusedDet>,
+    pub stats: FrameStats,
+}
+
+/// Calibrate scores and apply the per-class thresholds; returns the kept detections (with
+/// calibrated scores) and their indices in the input.
+fn prepare_lidar(dets: &[Det3d], cfg: &FusionConfig) -> (Vec<Det3d>, Vec<usize>) {
+    let mut kept = Vec::with_capacity(dets.len());
+    let mut idx = Vec::with_capacity(dets.len());
+    for (i, d) in dets.iter().enumerate() {
+        let s = cfg.lidar.calibrate(d.score);
+        if d.bbox.is_finite() && s.is_finite() && cfg.lidar.passes(d.class, s) {
+            kept.push(Det3d { score: s, ..*d });
+            idx.push(i);
+        }
+    }
+    (kept, idx)
+}
+
+fn prepare_2d(dets: &[Det2d], cfg: &FusionConfig) -> (Vec<Det2d>, Vec<usize>) {
+    let mut kept = Vec::with_capacity(dets.len());
+    let mut idx = Vec::with_capacity(dets.len());
+    for (i, d) in dets.iter().enumerate() {
+        let s = cfg.rgb.calibrate(d.score);
+        if s.is_finite() && cfg.rgb.passes(d.class, s) {
+            kept.push(Det2d { score: s, ..*d });
+            idx.push(i);
+        }
+    }
+    (kept, idx)
+}
+
+/// Fuse one frame. `ops` and `loc` are used by Detection Recovery only.
+pub fn fuse_frame(input: &FrameInput, cfg: &FusionConfig, ops: &dyn PointOps, loc: &dyn Localizer) -> FrameOutput {
+    fuse_frame_with(input, cfg, Some((ops, loc)))
+}
+
+/// Bbox Matching + Semantic Fusion only (Detection Recovery off whatever the configuration says):
+/// what the benchmark times.
+pub fn match_and_fuse(input: &FrameInput, cfg: &FusionConfig) -> FrameOutput {
+    fuse_frame_with(input, cfg, None)
+}
+
+fn fuse_frame_with(input: &FrameInput, cfg: &FusionConfig, rec: Option<(&dyn PointOps, &dyn Localizer)>) -> FrameOutput {
+    let mut st = FrameStats {
+        lidar_in: input.lidar.len(),
+        left_in: input.left.len(),
+        right_in: input.right.map_or(0, |r| r.len()),
+        ..Default::default()
+    };
+    let (lidar, lidar_idx) = prepare_lidar(input.lidar, cfg);
+    st.lidar_below_threshold = input.lidar.len() - lidar.len();
+    let (left, left_idx) = prepare_2d(input.left, cfg);
+    let (right, right_idx) = match input.right {
+        Some(r) if cfg.matching.use_right => {
+            let (d, i) = prepare_2d(r, cfg);
+            (Some(d), i)
+        }
+        _ => (None, Vec::new()),
+    };
+    st.rgb_below_threshold = (input.left.len() - left.len())
+        + match (input.right, &right) {
+            (Some(r), Some(rr)) => r.len() - rr.len(),
+            _ => 0,
+        };
+    let right_size = input.right_size.unwrap_or(input.left_size);
+
+    let mut out: Vec<FusedDet> = Vec::with_capacity(lidar.len());
+    // 2D boxes that go to recovery (valid, unassigned).
+    let (left_un, right_un): (Vec<Det2d>, Vec<Det2d>);
+
+    if cfg.modules.matching {
+        let mut views = vec![ViewInput { view: View::Left, size: input.left_size, dets: &left }];
+        if let Some(r) = &right {
+            views.push(ViewInput { view: View::Right, size: right_size, dets: r });
+        }
+        let m = match_boxes(&lidar, input.calib, &views, cfg.matching.tau_b);
+        for (i, d) in lidar.iter().enumerate() {
+            let index = lidar_idx[i];
+            match m.status[i] {
+                LidarStatus::Matched => {
+                    st.lidar_matched += 1;
+                    let mut det = *d;
+                    if cfg.modules.semantic {
+                        let mut got = m.matches_of(i).zip(views.iter()).map(|(mk, v)| {
+                            mk.map(|(k, _)| Labelled::new(v.dets[k].class, v.dets[k].score))
+                        });
+                        let l = got.next().flatten();
+                        let r = got.next().flatten();
+                        let f = semantic::fuse(Labelled::new(d.class, d.score), l, r, cfg.semantic.prior);
+                        if f.class != d.class {
+                            st.relabelled += 1;
+                        }
+                        det.class = f.class;
+                        det.score = f.score;
+                    }
+                    let l = m.views[0].lidar_to_2d[i].map(|(k, _)| left_idx[k]);
+                    let r = m.views.get(1).and_then(|v| v.lidar_to_2d[i]).map(|(k, _)| right_idx[k]);
+                    out.push(FusedDet { det, origin: Origin::Lidar { index, left: l, right: r } });
+                }
+                LidarStatus::Unmatched => match cfg.matching.unmatched {
+                    Unmatched::KeepDownweighted if d.score >= cfg.matching.unmatched_min_score => {
+                        st.lidar_kept_unmatched += 1;
+                        let det = Det3d { score: d.score * cfg.matching.unmatched_weight, ..*d };
+                        out.push(FusedDet { det, origin: Origin::Lidar { index, left: None, right: None } });
+                    }
+                    _ => st.lidar_removed += 1,
+                },
+                LidarStatus::OutOfView => st.lidar_out_of_view += 1,
+            }
+        }
+        st.rgb_invalid = m.views.iter().map(|v| v.invalid.len()).sum();
+        st.left_matched = m.views[0].det2d_to_lidar.iter().filter(|x| x.is_some()).count();
+        st.left_unassigned = m.views[0].unassigned.len();
+        left_un = m.views[0].unassigned.iter().map(|&k| Det2d { bbox: m.views[0].clamped[k], ..left[k] }).collect();
+        if let (Some(v), Some(r)) = (m.views.get(1), &right) {
+            st.right_matched = v.det2d_to_lidar.iter().filter(|x| x.is_some()).count();
+            st.right_unassigned = v.unassigned.len();
+            right_un = v.unassigned.iter().map(|&k| Det2d { bbox: v.clamped[k], ..r[k] }).collect();
+        } else {
+            right_un = Vec::new();
+        }
+    } else {
+        for (i, d) in lidar.iter().enumerate() {
+            out.push(FusedDet { det: *d, origin: Origin::Lidar { index: lidar_idx[i], left: None, right: None } });
+        }
+        let valid = |dets: &[Det2d], size: ImageSize| -> Vec<Det2d> {
+            dets.iter()
+                .filter_map(|d| {
+                    let b = d.bbox.clamp(size.w(), size.h());
+                    (b.is_finite() && b.is_nonempty()).then_some(Det2d { bbox: b, ..*d })
+                })
+                .collect()
+        };
+        left_un = valid(&left, input.left_size);
+        right_un = right.as_deref().map(|r| valid(r, right_size)).unwrap_or_default();
+        st.rgb_invalid = left.len() - left_un.len() + right.as_ref().map_or(0, |r| r.len() - right_un.len());
+        st.left_unassigned = left_un.len();
+        st.right_unassigned = right_un.len();
+    }
+    st.lidar_out = out.len();
+
+    st.recovery = if !cfg.modules.recovery || rec.is_none() {
+        RecoveryRun::Off
+    } else if right.is_none() {
+        RecoveryRun::NoRightDetections
+    } else if input.points.is_none() {
+        RecoveryRun::NoPoints
+    } else {
+        RecoveryRun::Ran
+    };
+    if let (RecoveryRun::Ran, Some((ops, loc)), false) = (st.recovery, rec, left_un.is_empty() || right_un.is_empty()) {
+        let rin = RecoveryInput {
+            calib: input.calib,
+            left_size: input.left_size,
+            right_size,
+            points: input.points.unwrap_or(&[]),
+            left: &left_un,
+            right: &right_un,
+        };
+        let r = recover(&rin, &cfg.recovery, ops, loc);
+        st.pairs = r.stats.pairs;
+        st.frustums_kept = r.stats.frustums_kept;
+        st.recovered = r.dets.len();
+        out.extend(r.dets.into_iter().map(|det| FusedDet { det, origin: Origin::Recovered }));
+    }
+    st.out = out.len();
+    FrameOutput { dets: out, stats: st }
+}
+

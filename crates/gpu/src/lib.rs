@@ -1,0 +1,390 @@
+//! hlcf's GPU plumbing without Burn: the one wgpu device of the process, and the WGSL point kernels of `shaders/` on it.
+//!
+//! [`GpuContext`] opens a headless device (Vulkan, Metal or DX12; Mesa's lavapipe under test).
+//! The networks' Burn wgpu backend is to be handed this same device and queue, so kernels and
+//! networks share one GPU context. [`GpuPointOps`] is the GPU twin of
+//! `fusion::point_ops::CpuPointOps`: same inputs, the same f32 arithmetic contract, identical
+//! results (tested on real frames).
+
+use bytemuck::{Pod, Zeroable};
+use fusion::point_ops::{projection_matrices_f32, BoxParamsF32, CpuPointOps, ImageBoxF32, PointOps};
+use geometry::{Box2d, Box3d, Calib};
+use std::sync::{Arc, Mutex};
+use wgpu::util::DeviceExt;
+
+const FRUSTUM_CROP_WGSL: &str = include_str!("../../../shaders/frustum_crop.wgsl");
+const POINTS_IN_BOXES_WGSL: &str = include_str!("../../../shaders/points_in_boxes.wgsl");
+const SUM_CHECK_WGSL: &str = include_str!("../../../shaders/sum_check.wgsl");
+const WORKGROUP: u32 = 256;
+/// Dispatch at most this many workgroups; the kernels loop with a grid stride beyond.
+const MAX_WORKGROUPS: u32 = 4096;
+
+#[derive(Debug)]
+pub struct GpuError(pub String);
+
+impl std::fmt::Display for GpuError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+impl std::error::Error for GpuError {}
+
+/// The process's GPU device and queue.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+}
+
+impl GpuContext {
+    /// Open the first GPU adapter of a native backend (no window, no GL), then run
+    /// [`GpuContext::self_check`]: a driver that miscomputes is refused.
+    pub fn new() -> Result<Arc<GpuContext>, GpuError> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+        desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+        let instance = wgpu::Instance::new(desc);
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| {
+            GpuError(format!(
+                "no GPU adapter ({e}): install a Vulkan driver (on Debian/Ubuntu without a GPU: mesa-vulkan-drivers, Mesa >= 25)"
+            ))
+        })?;
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("hlcf"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(|e| GpuError(format!("cannot open {} ({:?}): {e}", info.name, info.backend)))?;
+        let ctx = Arc::new(GpuContext { device, queue, info, limits });
+        ctx.self_check()?;
+        Ok(ctx)
+    }
+
+    /// One line naming the device and driver.
+    pub fn describe(&self) -> String {
+        format!("{} ({:?}, {} {})", self.info.name, self.info.backend, self.info.driver, self.info.driver_info)
+    }
+
+    /// Sum 2^20 ones on the device. Debian 12's Mesa 22 lavapipe returns 2^18 here.
+    pub fn self_check(&self) -> Result<(), GpuError> {
+        let n = 1u32 << 20;
+        let got = self.sum_ones(n);
+        if got != n {
+            return Err(GpuError(format!(
+                "{} miscomputes: a sum of {n} ones gave {got}; Mesa's lavapipe needs version 25 or newer (Debian 12: bookworm-backports)",
+                self.describe()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Sum of `n` ones computed on the device (the self-check's kernel).
+    pub fn sum_ones(&self, n: u32) -> u32 {
+        let d = &self.device;
+        let per_thread = 4u32;
+        let values = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("ones"),
+            contents: bytemuck::cast_slice(&vec![1u32; n as usize]),
+            usage: wgpu::BufferUsages::STORAGE,
+        });
+        let total = storage_init(d, "total", &[0u32]);
+        let params = uniform(d, &[n, per_thread, 0, 0]);
+        let pipeline = pipeline(d, SUM_CHECK_WGSL, "sum_check");
+        let bg = bind_group(d, &pipeline, &[&values, &total, &params]);
+        let mut enc = d.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&pipeline);
+            pass.set_bind_group(0, &bg, &[]);
+            pass.dispatch_workgroups(n.div_ceil(WORKGROUP * per_thread), 1, 1);
+        }
+        let out = self.read_u32(enc, &total, 1);
+        out[0]
+    }
+
+    /// Submit `enc` plus a copy of the first `len` u32 of `src` to a staging buffer; wait; read.
+    fn read_u32(&self, mut enc: wgpu::CommandEncoder, src: &wgpu::Buffer, len: usize) -> Vec<u32> {
+        if len == 0 {
+            self.queue.submit([enc.finish()]);
+            return Vec::new();
+        }
+        let bytes = (len * 4) as u64;
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        enc.copy_buffer_to_buffer(src, 0, &staging, 0, bytes);
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        slice.map_async(wgpu::MapMode::Read, |_| {});
+        let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+        let out = match slice.get_mapped_range() {
+            Ok(view) => bytemuck::cast_slice(&view).to_vec(),
+            Err(e) => panic!("mapping a GPU read-back buffer failed: {e:?}"),
+        };
+        staging.unmap();
+        out
+    }
+}
+
+fn storage_init<T: Pod>(d: &wgpu::Device, label: &str, data: &[T]) -> wgpu::Buffer {
+    // wgpu refuses zero-sized bindings: keep at least 16 bytes.
+    let mut bytes = bytemuck::cast_slice::<T, u8>(data).to_vec();
+    bytes.resize(bytes.len().max(16).next_multiple_of(4), 0);
+    d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some(label),
+        contents: &bytes,
+        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+    })
+}
+
+fn uniform(d: &wgpu::Device, v: &[u32; 4]) -> wgpu::Buffer {
+    d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some("params"),
+        contents: bytemuck::cast_slice(v),
+        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+    })
+}
+
+fn pipeline(d: &wgpu::Device, src: &str, label: &str) -> wgpu::ComputePipeline {
+    let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some(label),
+        source: wgpu::ShaderSource::Wgsl(src.into()),
+    });
+    d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(label),
+        layout: None,
+        module: &module,
+        entry_point: Some("main"),
+        compilation_options: Default::default(),
+        cache: None,
+    })
+}
+
+fn bind_group(d: &wgpu::Device, p: &wgpu::ComputePipeline, bufs: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+    let layout = p.get_bind_group_layout(0);
+    let entries: Vec<wgpu::BindGroupEntry> = bufs
+        .iter()
+        .enumerate()
+        .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() })
+        .collect();
+    d.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &layout, entries: &entries })
+}
+
+/// A storage buffer reused across frames, reallocated only when a frame needs more room.
+struct Reusable {
+    label: &'static str,
+    buf: Option<wgpu::Buffer>,
+}
+
+impl Reusable {
+    const fn new(label: &'static str) -> Self {
+        Reusable { label, buf: None }
+    }
+    /// A buffer of at least `bytes`, holding `data` at its start.
+    fn upload(&mut self, ctx: &GpuContext, data: &[u8], bytes: u64) -> &wgpu::Buffer {
+        let bytes = bytes.max(data.len() as u64).max(16).next_multiple_of(16);
+        if self.buf.as_ref().is_none_or(|b| b.size() < bytes) {
+            self.buf = Some(ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(self.label),
+                // Grow with headroom so that slowly growing frames do not reallocate every time.
+                size: bytes + bytes / 2,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }));
+        }
+        let buf = self.buf.as_ref().unwrap();
+        if !data.is_empty() {
+            ctx.queue.write_buffer(buf, 0, data);
+        }
+        buf
+    }
+}
+
+struct Buffers {
+    points: Reusable,
+    mats: Reusable,
+    boxes: Reusable,
+    counts: Reusable,
+    offsets: Reusable,
+    indices: Reusable,
+    first: Reusable,
+    params: wgpu::Buffer,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct BoxGpu {
+    a: [f32; 4],
+    b: [f32; 4],
+}
+
+/// GPU twin of `CpuPointOps` on the shared device. Buffers are kept between calls.
+pub struct GpuPointOps {
+    ctx: Arc<GpuContext>,
+    crop: wgpu::ComputePipeline,
+    pib: wgpu::ComputePipeline,
+    bufs: Mutex<Buffers>,
+}
+
+impl GpuPointOps {
+    pub fn new(ctx: Arc<GpuContext>) -> GpuPointOps {
+        let d = &ctx.device;
+        let crop = pipeline(d, FRUSTUM_CROP_WGSL, "frustum_crop");
+        let pib = pipeline(d, POINTS_IN_BOXES_WGSL, "points_in_boxes");
+        let bufs = Buffers {
+            points: Reusable::new("points"),
+            mats: Reusable::new("matrices"),
+            boxes: Reusable::new("boxes"),
+            counts: Reusable::new("counts"),
+            offsets: Reusable::new("offsets"),
+            indices: Reusable::new("indices"),
+            first: Reusable::new("first box"),
+            params: uniform(d, &[0; 4]),
+        };
+        GpuPointOps { ctx, crop, pib, bufs: Mutex::new(bufs) }
+    }
+
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Inputs larger than one storage binding go to the CPU twin (identical results).
+    fn fits(&self, bytes: u64) -> bool {
+        bytes <= self.ctx.limits.max_storage_buffer_binding_size as u64 && bytes <= self.ctx.limits.max_buffer_size / 2
+    }
+
+    fn workgroups(n: usize) -> u32 {
+        (n as u32).div_ceil(WORKGROUP).clamp(1, MAX_WORKGROUPS)
+    }
+
+    fn dispatch(&self, enc: &mut wgpu::CommandEncoder, p: &wgpu::ComputePipeline, bg: &wgpu::BindGroup, n: usize) {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        pass.set_pipeline(p);
+        pass.set_bind_group(0, bg, &[]);
+        pass.dispatch_workgroups(Self::workgroups(n), 1, 1);
+    }
+}
+
+impl PointOps for GpuPointOps {
+    fn frustum_crop(&self, points: &[[f32; 4]], calib: &Calib, pairs: &[(Box2d, Box2d)]) -> Vec<Vec<u32>> {
+        if points.is_empty() || pairs.is_empty() {
+            return vec![Vec::new(); pairs.len()];
+        }
+        if !self.fits((points.len() * 16) as u64) || !self.fits((pairs.len() * 32) as u64) {
+            return CpuPointOps.frustum_crop(points, calib, pairs);
+        }
+        let ctx = &*self.ctx;
+        let mut b = self.bufs.lock().unwrap_or_else(|e| e.into_inner());
+        let [ml, mr] = projection_matrices_f32(calib);
+        let mats: Vec<f32> = ml.iter().chain(mr.iter()).copied().collect();
+        let boxes: Vec<[f32; 4]> = pairs
+            .iter()
+            .flat_map(|(l, r)| {
+                let (l, r) = (ImageBoxF32::new(l), ImageBoxF32::new(r));
+                [[l.x1, l.y1, l.x2, l.y2], [r.x1, r.y1, r.x2, r.y2]]
+            })
+            .collect();
+        let zeros = vec![0u32; pairs.len()];
+        let k = pairs.len();
+        let (n, kk) = (points.len() as u32, k as u32);
+        b.points.upload(ctx, bytemuck::cast_slice(points), 0);
+        b.mats.upload(ctx, bytemuck::cast_slice(&mats), 0);
+        b.boxes.upload(ctx, bytemuck::cast_slice(&boxes), 0);
+        b.counts.upload(ctx, bytemuck::cast_slice(&zeros), 0);
+        b.offsets.upload(ctx, bytemuck::cast_slice(&zeros), 0);
+        b.indices.upload(ctx, &[], 16);
+        ctx.queue.write_buffer(&b.params, 0, bytemuck::cast_slice(&[n, kk, 0u32, 0u32]));
+        let bind = |b: &Buffers| {
+            let list = [&b.points, &b.mats, &b.boxes, &b.counts, &b.offsets, &b.indices];
+            let mut bufs: Vec<&wgpu::Buffer> = list.iter().map(|r| r.buf.as_ref().unwrap()).collect();
+            bufs.push(&b.params);
+            bind_group(&ctx.device, &self.crop, &bufs)
+        };
+        // Pass 0: counts.
+        let bg = bind(&*b);
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        self.dispatch(&mut enc, &self.crop, &bg, points.len());
+        let counts = ctx.read_u32(enc, b.counts.buf.as_ref().unwrap(), k);
+        let mut offsets = Vec::with_capacity(k);
+        let mut total = 0u32;
+        for c in &counts {
+            offsets.push(total);
+            total += c;
+        }
+        if total == 0 {
+            return vec![Vec::new(); k];
+        }
+        if !self.fits(total as u64 * 4) {
+            return CpuPointOps.frustum_crop(points, calib, pairs);
+        }
+        // Pass 1: each hit's index into its pair's segment.
+        b.counts.upload(ctx, bytemuck::cast_slice(&zeros), 0);
+        b.offsets.upload(ctx, bytemuck::cast_slice(&offsets), 0);
+        b.indices.upload(ctx, &[], total as u64 * 4);
+        ctx.queue.write_buffer(&b.params, 0, bytemuck::cast_slice(&[n, kk, 0u32, 1u32]));
+        let bg = bind(&*b);
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        self.dispatch(&mut enc, &self.crop, &bg, points.len());
+        let flat = ctx.read_u32(enc, b.indices.buf.as_ref().unwrap(), total as usize);
+        offsets
+            .iter()
+            .zip(&counts)
+            .map(|(&o, &c)| {
+                let mut seg = flat[o as usize..(o + c) as usize].to_vec();
+                // Atomic appends arrive in any order: the contract is ascending indices.
+                seg.sort_unstable();
+                seg
+            })
+            .collect()
+    }
+
+    fn points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> (Vec<u32>, Vec<i32>) {
+        if points.is_empty() || boxes.is_empty() {
+            return (vec![0; boxes.len()], vec![-1; points.len()]);
+        }
+        if !self.fits((points.len() * 16) as u64) || !self.fits((boxes.len() * 32) as u64) {
+            return CpuPointOps.points_in_boxes(points, boxes);
+        }
+        let ctx = &*self.ctx;
+        let mut b = self.bufs.lock().unwrap_or_else(|e| e.into_inner());
+        let params: Vec<BoxGpu> = boxes
+            .iter()
+            .map(|bx| {
+                let p = BoxParamsF32::new(bx);
+                BoxGpu { a: [p.cx, p.cy, p.z0, p.z1], b: [p.hl, p.hw, p.c, p.s] }
+            })
+            .collect();
+        let zeros = vec![0u32; boxes.len()];
+        b.points.upload(ctx, bytemuck::cast_slice(points), 0);
+        b.boxes.upload(ctx, bytemuck::cast_slice(&params), 0);
+        b.counts.upload(ctx, bytemuck::cast_slice(&zeros), 0);
+        b.first.upload(ctx, &[], points.len() as u64 * 4);
+        ctx.queue.write_buffer(&b.params, 0, bytemuck::cast_slice(&[points.len() as u32, boxes.len() as u32, 0u32, 0u32]));
+        let bufs = [
+            b.points.buf.as_ref().unwrap(),
+            b.boxes.buf.as_ref().unwrap(),
+            b.counts.buf.as_ref().unwrap(),
+            b.first.buf.as_ref().unwrap(),
+            &b.params,
+        ];
+        let bg = bind_group(&ctx.device, &self.pib, &bufs);
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        self.dispatch(&mut enc, &self.pib, &bg, points.len());
+        let counts = ctx.read_u32(enc, b.counts.buf.as_ref().unwrap(), boxes.len());
+        let enc = ctx.device.create_command_encoder(&Default::default());
+        let first = ctx.read_u32(enc, b.first.buf.as_ref().unwrap(), points.len());
+        (counts, first.into_iter().map(|v| v as i32).collect())
+    }
+}
