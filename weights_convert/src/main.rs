@@ -1,0 +1,66 @@
+//! `weights_convert --model NAME [--contract FILE.tsv] INPUT.pth OUTPUT.safetensors`
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+use weights_convert::{convert_with, Model, ReadOptions};
+
+#[derive(Parser)]
+#[command(
+    name = "weights_convert",
+    version,
+    about = "Convert an mmdet3d PointPillars / mmdet Faster R-CNN .pth checkpoint to safetensors, \
+             checking every key and shape; pickled code is never executed"
+)]
+struct Args {
+    /// Which model the checkpoint is for: pointpillars-kitti-3class | faster-rcnn-r101-fpn-3class
+    #[arg(long, value_parser = parse_model)]
+    model: Model,
+    /// Expected keys and shapes (`key<TAB>[d0, d1, ...]` lines) instead of the built-in list,
+    /// e.g. for a reduced test variant of the model.
+    #[arg(long, value_name = "FILE.tsv")]
+    contract: Option<PathBuf>,
+    /// Accept this global (`module.name`) as an inert placeholder in meta (never called).
+    #[arg(long, value_name = "MODULE.NAME")]
+    allow_inert: Vec<String>,
+    /// The PyTorch checkpoint.
+    input: PathBuf,
+    /// The safetensors file to write (atomically).
+    output: PathBuf,
+}
+
+fn parse_model(s: &str) -> Result<Model, String> {
+    Model::from_cli_name(s).ok_or_else(|| {
+        let names: Vec<&str> = Model::ALL.iter().map(|m| m.cli_name()).collect();
+        format!("unknown model {s:?}; one of: {}", names.join(", "))
+    })
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let contract = match &args.contract {
+        Some(p) => args.model.contract_from_file(p),
+        None => Ok(args.model.contract()),
+    };
+    let result = contract.and_then(|c| {
+        convert_with(
+            &args.input,
+            &c,
+            &args.output,
+            &ReadOptions {
+                extra_inert_globals: args.allow_inert.clone(),
+            },
+        )
+    });
+    match result {
+        Ok(summary) => {
+            println!("{summary}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("weights_convert: error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
