@@ -23,7 +23,6 @@ use anyhow::{bail, Context, Result};
 use fusion::config::{FusionConfig, ScoreMap};
 use fusion::localizer::GeometricBaseline;
 use fusion::pipeline::{fuse_frame, FrameInput, FrameStats, Origin};
-use fusion::point_ops::CpuPointOps;
 use geometry::{Calib, Det2d, Det3d, ImageSize, View};
 use indicatif::{ProgressBar, ProgressStyle};
 use kitti::{KittiRoot, Object, ScoreColumn};
@@ -75,6 +74,11 @@ pub struct Args {
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
+    /// Where the point kernels of Detection Recovery run: `auto` (the GPU when a working one is
+    /// found, else the CPU with a one-line notice), `gpu` (an error without one) or `cpu`. The
+    /// results are identical.
+    #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
+    device: crate::device::DeviceChoice,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -310,7 +314,8 @@ pub fn run(args: Args) -> Result<()> {
         eprintln!("notice: {n}");
     }
     let ctx = Ctx { root: &root, args: &args, cfg: &cfg, left: &left, right: right.as_ref() };
-    let ops = CpuPointOps;
+    // The kernels only run for recovery; don't open a GPU for frames that cannot recover.
+    let ops = crate::device::point_ops(if args.rgb_right.is_some() { args.device } else { crate::device::DeviceChoice::Cpu })?;
     let loc = GeometricBaseline::default();
 
     let pb = ProgressBar::new(ids.len() as u64);
@@ -351,7 +356,7 @@ pub fn run(args: Args) -> Result<()> {
                 right: ctx.right.map(|_| fr.right.as_deref().unwrap_or(&[])),
                 points: fr.points.as_deref(),
             };
-            let out = fuse_frame(&input, &cfg, &ops, &loc);
+            let out = fuse_frame(&input, &cfg, ops.as_ref(), &loc);
             let objects: Vec<Object> = out
                 .dets
                 .iter()

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod device;
 mod eval_cmd;
 mod fuse_cmd;
 mod info_cmd;

@@ -1,0 +1,82 @@
+//! `hlcf fuse --device`: the GPU and CPU kernels give identical fused files, and without a
+//! Vulkan driver `auto` falls back to the CPU with a one-line notice.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// LiDAR input: the GT of 000107 without cars 1 and 4; 2D input: every car, left = label box,
+/// right = the GT box projected into image_3.
+fn inputs(dir: &Path) {
+    let root = kitti::KittiRoot::new(&repo().join("data/sample")).unwrap();
+    let calib = root.calib("000107").unwrap();
+    let size = root.left_size("000107").unwrap();
+    let cars: Vec<kitti::Object> = root.labels("000107").unwrap().unwrap().into_iter().filter(|o| o.kind == "Car").collect();
+    let scored = |o: &kitti::Object| kitti::Object { score: Some(0.9), ..o.clone() };
+    let lidar: Vec<_> = cars.iter().enumerate().filter(|(i, _)| *i != 1 && *i != 4).map(|(_, o)| scored(o)).collect();
+    let left: Vec<_> = cars.iter().map(scored).collect();
+    let right: Vec<_> = cars
+        .iter()
+        .map(|o| kitti::Object { bbox: calib.project_box(geometry::View::Right, &o.box3d(&calib), size).unwrap(), ..scored(o) })
+        .collect();
+    for (name, objs) in [("lidar", lidar), ("left", left), ("right", right)] {
+        std::fs::create_dir_all(dir.join(name)).unwrap();
+        kitti::write_objects_atomic(&dir.join(name).join("000107.txt"), &objs).unwrap();
+    }
+}
+
+fn fuse(dir: &Path, out: &str, device: &str, env: &[(&str, &str)]) -> std::process::Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_hlcf"));
+    c.current_dir(repo()).args(["fuse", "--data", "data/sample", "--device", device]);
+    for (flag, sub) in [("--lidar", "lidar"), ("--rgb-left", "left"), ("--rgb-right", "right"), ("--out", out)] {
+        c.arg(flag).arg(dir.join(sub));
+    }
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.output().unwrap()
+}
+
+fn gpu_expected() -> bool {
+    std::env::var_os("CI").is_some() || gpu::GpuContext::new().is_ok()
+}
+
+#[test]
+fn gpu_and_cpu_kernels_give_identical_fused_results() {
+    let d = tempfile::tempdir().unwrap();
+    inputs(d.path());
+    let cpu = fuse(d.path(), "out_cpu", "cpu", &[]);
+    assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
+    let fused = std::fs::read_to_string(d.path().join("out_cpu/000107.txt")).unwrap();
+    // 5 LiDAR cars kept and the 2 removed ones recovered.
+    assert_eq!(fused.lines().count(), 7, "{fused}");
+    if !gpu_expected() {
+        eprintln!("SKIPPED the GPU half: no usable GPU here (and not CI)");
+        return;
+    }
+    let g = fuse(d.path(), "out_gpu", "gpu", &[]);
+    assert!(g.status.success(), "{}", String::from_utf8_lossy(&g.stderr));
+    assert!(String::from_utf8_lossy(&g.stderr).contains("point kernels on"));
+    assert_eq!(std::fs::read_to_string(d.path().join("out_gpu/000107.txt")).unwrap(), fused);
+}
+
+#[test]
+fn without_a_vulkan_driver_auto_falls_back_to_the_cpu() {
+    let d = tempfile::tempdir().unwrap();
+    inputs(d.path());
+    // The Vulkan loader finds no driver when pointed at none.
+    let no_driver = [("VK_ICD_FILENAMES", "/nonexistent.json"), ("VK_DRIVER_FILES", "/nonexistent.json")];
+    let o = fuse(d.path(), "out", "auto", &no_driver);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    let notices: Vec<&str> = err.lines().filter(|l| l.starts_with("notice: no usable GPU")).collect();
+    assert_eq!(notices.len(), 1, "{err}");
+    assert_eq!(std::fs::read_to_string(d.path().join("out/000107.txt")).unwrap().lines().count(), 7);
+    // Asking for the GPU explicitly is an error, not a silent fallback.
+    let o = fuse(d.path(), "out2", "gpu", &no_driver);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--device gpu: no GPU adapter"), "{}", String::from_utf8_lossy(&o.stderr));
+}
