@@ -57,7 +57,9 @@ pub struct Args {
     /// applied after --config).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
-    /// The paper's rules for unmatched LiDAR boxes (`matching.unmatched = "remove"`), applied
+    /// The paper's rules where hlcf's defaults differ: unmatched LiDAR boxes removed
+    /// (`matching.unmatched = "remove"`), verification on unclamped projections
+    /// (`recovery.clamp_projection = false`); applied
     /// before --set.
     #[arg(long)]
     paper: bool,
@@ -272,7 +274,10 @@ pub fn run(args: Args) -> Result<()> {
         None => FusionConfig::default(),
     };
     if args.paper {
-        cfg.matching.unmatched = fusion::config::Unmatched::Remove;
+        // The release's behaviour where hlcf's defaults differ from it.
+        let paper = FusionConfig::paper();
+        cfg.matching.unmatched = paper.matching.unmatched;
+        cfg.recovery.clamp_projection = paper.recovery.clamp_projection;
     }
     for s in &args.set {
         cfg.set(s)?;
