@@ -116,12 +116,15 @@ fn bench(frames: &[EvalFrame], opts: &EvalOptions, bench_frames: Option<usize>, 
         let t = Instant::now();
         let rows = eval::evaluate(&frames, opts);
         fast_s = fast_s.min(t.elapsed().as_secs_f64());
-        assert_eq!(rows, fast_rows, "evaluation is deterministic");
+        if format!("{rows:?}") != format!("{fast_rows:?}") {
+            anyhow::bail!("benchmark: two runs of the evaluation differ");
+        }
     }
     let t = Instant::now();
     let base_rows = eval::evaluate_reference(&frames, opts);
     let base_s = t.elapsed().as_secs_f64();
-    let same = base_rows == fast_rows;
+    // Compared as printed, so that NaN precisions (no detections at a threshold) compare equal.
+    let same = format!("{base_rows:?}") == format!("{fast_rows:?}");
     println!("benchmark: {} frames, {} rows", frames.len(), fast_rows.len());
     println!(
         "  evaluate ({} threads, pruned candidates): {:>9.4} s  {:>10.0} frames/s",

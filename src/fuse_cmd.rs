@@ -320,7 +320,8 @@ pub fn run(args: Args) -> Result<()> {
     }
     let ctx = Ctx { root: &root, args: &args, cfg: &cfg, left: &left, right: right.as_ref() };
     // The kernels only run for recovery; don't open a GPU for frames that cannot recover.
-    let ops = crate::device::point_ops(if args.rgb_right.is_some() { args.device } else { crate::device::DeviceChoice::Cpu })?;
+    let recovers = args.rgb_right.is_some() && cfg.modules.recovery;
+    let ops = crate::device::point_ops(if recovers { args.device } else { crate::device::DeviceChoice::Cpu })?;
     let loc = GeometricBaseline::default();
 
     let pb = ProgressBar::new(ids.len() as u64);
@@ -399,7 +400,10 @@ pub fn run(args: Args) -> Result<()> {
             Err(e) => {
                 let msg = format!("{e:#}");
                 pb.suspend(|| eprintln!("error: frame {id}: {msg}"));
-                failed.push(json!({ "id": id, "error": msg }));
+                // A result left by an earlier run must not pass for this run's output.
+                let stale = args.out.join(format!("{id}.txt"));
+                let removed = stale.exists() && std::fs::remove_file(&stale).is_ok();
+                failed.push(json!({ "id": id, "error": msg, "removed_stale_result": removed }));
             }
         }
     }

@@ -66,7 +66,8 @@ pub fn run(args: Args) -> Result<()> {
             .map(|o| (o.box3d(calib), o.kind.clone()))
             .collect();
         let name = d.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| d.display().to_string());
-        sources.push(Source { name, colour: Rgb(PALETTE[(k + 1) % PALETTE.len()]), boxes });
+        // Ground truth keeps the first colour; the sources cycle through the others.
+        sources.push(Source { name, colour: Rgb(PALETTE[1 + k % (PALETTE.len() - 1)]), boxes });
     }
     let img = render(&frame, &sources);
     let mut png = Vec::new();
@@ -182,13 +183,20 @@ fn clip_segment(a: (f32, f32), b: (f32, f32), r: (f32, f32, f32, f32)) -> Option
 fn draw_bev_box(img: &mut RgbImage, b: &Box3d, c: Rgb<u8>, w: u32, img_h: u32) {
     let corners = b.bev_corners();
     let px: Vec<(f32, f32)> = corners.iter().map(|&(x, y)| bev_pixel(x, y, w, img_h)).collect();
+    // Boxes beyond the view's 70 m x 80 m are cut at its edge (never drawn over the image).
+    let area = (1.0, (img_h + LEGEND_H) as f32 + 1.0, w as f32 - 2.0, img.height() as f32 - 2.0);
+    let mut seg = |a: (f32, f32), e: (f32, f32)| {
+        if let Some((a, e)) = clip_segment(a, e, area) {
+            thick_line(img, a, e, c);
+        }
+    };
     for i in 0..4 {
-        thick_line(img, px[i], px[(i + 1) % 4], c);
+        seg(px[i], px[(i + 1) % 4]);
     }
     // Heading: from the centre to the middle of the front edge.
     let centre = bev_pixel(b.x, b.y, w, img_h);
     let front = ((px[0].0 + px[3].0) * 0.5, (px[0].1 + px[3].1) * 0.5);
-    thick_line(img, centre, front, c);
+    seg(centre, front);
 }
 
 /// Points coloured by height (blue low, yellow high), brighter with reflectance.

@@ -1,21 +1,13 @@
 //! `hlcf fuse` on the 14 real KITTI frames (../shared/data/kitti): ground-truth 3D boxes as the
 //! LiDAR input and the label_2 boxes as the 2D input must match almost one to one; with right
 //! boxes for frame 000107 (the GT projected into P3) and its point cloud, Detection Recovery runs.
-//! Skipped with a message when the data is absent; a failure when CI=true.
+//! Skipped with a message when the data is absent; a failure in CI.
 
 use std::path::PathBuf;
 use std::process::Command;
 
 fn kitti() -> Option<PathBuf> {
-    let p = std::env::var_os("HLCF_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/work/shared")).join("data/kitti");
-    if p.join("training/label_2").is_dir() {
-        return Some(p);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("{}: not found and CI=true", p.display());
-    }
-    eprintln!("SKIPPED: {} not found; set HLCF_SHARED", p.display());
-    None
+    testdata::shared("data/kitti")
 }
 
 #[test]
@@ -82,5 +74,8 @@ fn ground_truth_matches_itself_and_recovery_runs_with_a_right_view() {
     let f107 = sum["per_frame"].as_array().unwrap().iter().find(|f| f["id"] == "000107").unwrap();
     assert!(f107["stats"]["pairs"].as_u64().unwrap() >= 1, "{f107}");
     assert!(f107["stats"]["frustums_kept"].as_u64().unwrap() >= 1, "{f107}");
+    // The LiDAR input lacks 000107's cars (see above), so they come back from the stereo pair:
+    // all but the truncated nearest one, which the release's unclamped verification rejects.
+    assert!(f107["stats"]["recovered"].as_u64().unwrap() >= 5, "{f107}");
     eprintln!("{matched} of {n_objects} GT objects matched; recovery on 000107: pairs {}, frustums {}, recovered {}", t["pairs"], t["frustums_kept"], t["recovered"]);
 }

@@ -3,8 +3,8 @@
 //! land within a few tenths of ../shared/reference/fusion_reference_DEV.tsv (the official devkit
 //! on a straightforward implementation of the same rules).
 //!
-//! Needs ../shared (HLCF_SHARED, default /work/shared): skipped with a message when absent, and a
-//! failure when the environment variable CI is "true".
+//! Needs ../shared beside the checkout (or HLCF_SHARED): skipped with a message when absent, and a
+//! failure in CI.
 
 use kitti::eval::{evaluate, load_frames, Difficulty, EvalOptions, Metric, OverlapSet};
 use std::collections::BTreeMap;
@@ -12,15 +12,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn shared() -> Option<PathBuf> {
-    let p = std::env::var_os("HLCF_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/work/shared"));
-    if p.join("reference/fusion_reference_DEV.tsv").is_file() && p.join("data/detections_dev").is_dir() {
-        return Some(p);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("{}: shared data not found and CI=true", p.display());
-    }
-    eprintln!("SKIPPED: {} (shared data) not found; set HLCF_SHARED", p.display());
-    None
+    testdata::shared("reference/fusion_reference_DEV.tsv")?;
+    testdata::shared("data/detections_dev")?.parent()?.parent().map(PathBuf::from)
 }
 
 type Aps = BTreeMap<String, f64>;

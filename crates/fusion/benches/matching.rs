@@ -1,8 +1,8 @@
 //! Bbox Matching + Semantic Fusion per frame, single thread, against a naive reference in the same
 //! run.
 //!
-//! `cargo bench -p hlcf-fusion --bench matching` (data: `HLCF_SHARED_DATA`, default
-//! ../shared/data, i.e. /work/shared/data from the repository root).
+//! `cargo bench -p hlcf-fusion --bench matching` (data: ../shared/data beside the checkout, or
+//! `$HLCF_SHARED/data`).
 //!
 //! Two inputs:
 //! 1. the 14 real frames of `kitti/training`: GT 3D boxes of the three classes as LiDAR input and
@@ -34,9 +34,7 @@ struct Frame {
 }
 
 fn data_root() -> PathBuf {
-    std::env::var_os("HLCF_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"))
+    testdata::shared("data").unwrap_or_else(|| PathBuf::from("../shared/data"))
 }
 
 fn gt_frames(root: &std::path::Path) -> Vec<Frame> {
@@ -196,7 +194,7 @@ fn bench(name: &str, frames: &[Frame], reps: usize) {
 fn main() {
     let root = data_root();
     if !root.join("kitti").is_dir() {
-        eprintln!("no KITTI data at {} (set HLCF_SHARED_DATA): nothing to benchmark", root.display());
+        eprintln!("no KITTI data at {} (set HLCF_SHARED): nothing to benchmark", root.display());
         return;
     }
     // Single thread by construction (nothing here spawns threads).

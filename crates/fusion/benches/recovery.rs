@@ -81,10 +81,8 @@ fn time<R>(budget: f64, mut f: impl FnMut() -> R) -> f64 {
 }
 
 fn main() {
-    let root = std::env::var("HLCF_KITTI_ROOT")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|_| workspace_root().join("../shared/data/kitti"));
-    let root = kitti::KittiRoot::new(&root).expect("KITTI root (set HLCF_KITTI_ROOT)");
+    let Some(root) = testdata::shared("data/kitti") else { return };
+    let root = kitti::KittiRoot::new(&root).expect("KITTI root");
     let ids = root.frame_ids().expect("frame ids");
     let cfg = RecoveryConfig::default();
     println!("Detection Recovery per frame, single thread, localizer excluded (median of repetitions)");

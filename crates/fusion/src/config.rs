@@ -324,6 +324,16 @@ impl FusionConfig {
         if !(self.semantic.prior > 0.0 && self.semantic.prior <= 1.0) {
             return bad("semantic.prior", "must be in (0, 1]");
         }
+        let r = &self.recovery;
+        if !(r.enlarge.is_finite() && r.enlarge >= 0.0) {
+            return bad("recovery.enlarge", "must be finite and >= 0");
+        }
+        if !(r.tau_r.is_finite() && (0.0..1.0).contains(&r.tau_r)) {
+            return bad("recovery.tau_r", "must be in [0, 1)");
+        }
+        if r.max_pair_cost.is_some_and(|c| !(c.is_finite() && c >= 0.0)) {
+            return bad("recovery.max_pair_cost", "must be finite and >= 0");
+        }
         self.lidar.check("lidar")?;
         self.rgb.check("rgb")?;
         Ok(())

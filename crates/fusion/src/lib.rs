@@ -9,7 +9,8 @@
 //!
 //! Every threshold lives in [`config::FusionConfig`]. Fusion knows nothing of Burn: points go
 //! through the [`point_ops::PointOps`] trait and boxes are regressed by a [`localizer::Localizer`],
-//! both implemented on the CPU here and on the GPU by the models crate.
+//! implemented on the CPU here; the gpu crate runs the point kernels on wgpu and the models crate
+//! will provide the Frustum PointNet localizer.
 
 pub mod assign;
 pub mod config;

@@ -285,7 +285,8 @@ fn fuse_frame_with(input: &FrameInput, cfg: &FusionConfig, rec: Option<(&dyn Poi
             left: &left_un,
             right: &right_un,
         };
-        let r = recover(&rin, &cfg.recovery, ops, loc);
+        let rcfg = crate::recovery::RecoveryConfig { prior: cfg.semantic.prior, ..cfg.recovery.clone() };
+        let r = recover(&rin, &rcfg, ops, loc);
         st.pairs = r.stats.pairs;
         st.frustums_kept = r.stats.frustums_kept;
         st.recovered = r.dets.len();

@@ -1,5 +1,5 @@
 //! Point-cloud kernels of Detection Recovery behind one trait, so that a GPU (WGSL) twin in the
-//! models crate can replace the CPU implementation here and give IDENTICAL results.
+//! gpu crate (`gpu::GpuPointOps`) can replace the CPU implementation here and give IDENTICAL results.
 //!
 //! # Arithmetic contract (what a twin must reproduce bit for bit)
 //! All per-point arithmetic is IEEE-754 binary32 with round-to-nearest-even, every operation
@@ -38,7 +38,7 @@
 
 use geometry::{Box2d, Box3d, Calib, View};
 
-/// Point-cloud kernels used by Detection Recovery (CPU here, GPU in the models crate).
+/// Point-cloud kernels used by Detection Recovery (CPU here, GPU in the gpu crate).
 ///
 /// Points are `[x, y, z, intensity]` in the LiDAR frame. See the module documentation for the
 /// exact arithmetic an implementation must follow.

@@ -481,7 +481,7 @@ fn recover_removed(fd: &FrameData, removed: &[usize], cfg: &RecoveryConfig) -> (
 }
 
 fn frame_000107() -> FrameData {
-    let fd = load(&kitti_root_with("000107"), "000107");
+    let fd = load(&kitti_root_with("000107").expect("the shipped sample holds 000107"), "000107");
     assert_eq!(fd.objects.len(), 7);
     assert!(fd.objects.iter().all(|o| o.class == Class::Car && o.right.is_some()));
     fd

@@ -8,7 +8,6 @@
 use fusion::point_ops::{CpuPointOps, PointOps};
 use geometry::{Box2d, Box3d, View};
 use gpu::{GpuContext, GpuPointOps};
-use std::path::PathBuf;
 use std::time::Instant;
 
 struct Input {
@@ -19,9 +18,7 @@ struct Input {
 }
 
 fn inputs() -> Vec<Input> {
-    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let shared = std::env::var_os("HLCF_SHARED").map(PathBuf::from).unwrap_or_else(|| repo.join("../shared")).join("data/kitti");
-    let root = if shared.is_dir() { shared } else { repo.join("data/sample") };
+    let root = testdata::shared("data/kitti").unwrap_or_else(testdata::sample_root);
     let root = kitti::KittiRoot::new(&root).unwrap();
     let mut out = Vec::new();
     for id in root.frame_ids().unwrap() {

@@ -107,15 +107,14 @@ impl GpuContext {
             pass.set_bind_group(0, &bg, &[]);
             pass.dispatch_workgroups(n.div_ceil(WORKGROUP * per_thread), 1, 1);
         }
-        let out = self.read_u32(enc, &total, 1);
-        out[0]
+        self.read_u32(enc, &total, 1).map(|v| v[0]).unwrap_or(0)
     }
 
     /// Submit `enc` plus a copy of the first `len` u32 of `src` to a staging buffer; wait; read.
-    fn read_u32(&self, mut enc: wgpu::CommandEncoder, src: &wgpu::Buffer, len: usize) -> Vec<u32> {
+    fn read_u32(&self, mut enc: wgpu::CommandEncoder, src: &wgpu::Buffer, len: usize) -> Result<Vec<u32>, GpuError> {
         if len == 0 {
             self.queue.submit([enc.finish()]);
-            return Vec::new();
+            return Ok(Vec::new());
         }
         let bytes = (len * 4) as u64;
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
@@ -128,12 +127,28 @@ impl GpuContext {
         self.queue.submit([enc.finish()]);
         let slice = staging.slice(..);
         slice.map_async(wgpu::MapMode::Read, |_| {});
-        let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| GpuError(format!("waiting for the GPU failed: {e}")))?;
         let out = match slice.get_mapped_range() {
             Ok(view) => bytemuck::cast_slice(&view).to_vec(),
-            Err(e) => panic!("mapping a GPU read-back buffer failed: {e:?}"),
+            Err(e) => return Err(GpuError(format!("mapping a GPU read-back buffer failed: {e:?}"))),
         };
         staging.unmap();
+        Ok(out)
+    }
+
+    /// Run `f` with validation and out-of-memory errors captured (wgpu's default would panic).
+    fn checked<T>(&self, f: impl FnOnce() -> Result<T, GpuError>) -> Result<T, GpuError> {
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let out = f();
+        if let Some(e) = pollster::block_on(oom.pop()) {
+            return Err(GpuError(format!("GPU out of memory: {e}")));
+        }
+        if let Some(e) = pollster::block_on(validation.pop()) {
+            return Err(GpuError(format!("GPU validation error: {e}")));
+        }
         out
     }
 }
@@ -196,10 +211,12 @@ impl Reusable {
     fn upload(&mut self, ctx: &GpuContext, data: &[u8], bytes: u64) -> &wgpu::Buffer {
         let bytes = bytes.max(data.len() as u64).max(16).next_multiple_of(16);
         if self.buf.as_ref().is_none_or(|b| b.size() < bytes) {
+            // Grow with headroom so that slowly growing frames do not reallocate every time, but
+            // never past what one binding may hold (the whole buffer is bound).
+            let cap = ctx.limits.max_storage_buffer_binding_size as u64 / 16 * 16;
             self.buf = Some(ctx.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(self.label),
-                // Grow with headroom so that slowly growing frames do not reallocate every time.
-                size: bytes + bytes / 2,
+                size: (bytes + bytes / 2).min(cap).max(bytes),
                 usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             }));
@@ -277,6 +294,12 @@ impl GpuPointOps {
     }
 }
 
+/// Say once per process that a GPU call failed and the CPU twin answered instead.
+fn fell_back(what: &str, e: &GpuError) {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| eprintln!("notice: GPU {what} failed ({e}); the CPU twin answers instead"));
+}
+
 impl PointOps for GpuPointOps {
     fn frustum_crop(&self, points: &[[f32; 4]], calib: &Calib, pairs: &[(Box2d, Box2d)]) -> Vec<Vec<u32>> {
         if points.is_empty() || pairs.is_empty() {
@@ -285,6 +308,36 @@ impl PointOps for GpuPointOps {
         if !self.fits((points.len() * 16) as u64) || !self.fits((pairs.len() * 32) as u64) {
             return CpuPointOps.frustum_crop(points, calib, pairs);
         }
+        match self.ctx.checked(|| self.try_frustum_crop(points, calib, pairs)) {
+            Ok(Some(r)) => r,
+            Ok(None) => CpuPointOps.frustum_crop(points, calib, pairs),
+            Err(e) => {
+                fell_back("frustum crop", &e);
+                CpuPointOps.frustum_crop(points, calib, pairs)
+            }
+        }
+    }
+
+    fn points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> (Vec<u32>, Vec<i32>) {
+        if points.is_empty() || boxes.is_empty() {
+            return (vec![0; boxes.len()], vec![-1; points.len()]);
+        }
+        if !self.fits((points.len() * 16) as u64) || !self.fits((boxes.len() * 32) as u64) {
+            return CpuPointOps.points_in_boxes(points, boxes);
+        }
+        match self.ctx.checked(|| self.try_points_in_boxes(points, boxes)) {
+            Ok(r) => r,
+            Err(e) => {
+                fell_back("points in boxes", &e);
+                CpuPointOps.points_in_boxes(points, boxes)
+            }
+        }
+    }
+}
+
+impl GpuPointOps {
+    /// `None` when the hits would not fit one binding (the caller asks the CPU twin).
+    fn try_frustum_crop(&self, points: &[[f32; 4]], calib: &Calib, pairs: &[(Box2d, Box2d)]) -> Result<Option<Vec<Vec<u32>>>, GpuError> {
         let ctx = &*self.ctx;
         let mut b = self.bufs.lock().unwrap_or_else(|e| e.into_inner());
         let [ml, mr] = projection_matrices_f32(calib);
@@ -316,29 +369,31 @@ impl PointOps for GpuPointOps {
         let bg = bind(&*b);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         self.dispatch(&mut enc, &self.crop, &bg, points.len());
-        let counts = ctx.read_u32(enc, b.counts.buf.as_ref().unwrap(), k);
-        let mut offsets = Vec::with_capacity(k);
-        let mut total = 0u32;
-        for c in &counts {
-            offsets.push(total);
-            total += c;
-        }
+        let counts = ctx.read_u32(enc, b.counts.buf.as_ref().unwrap(), k)?;
+        // Hits are at most points x pairs: sum in u64 and refuse what one binding cannot hold.
+        let total: u64 = counts.iter().map(|&c| c as u64).sum();
         if total == 0 {
-            return vec![Vec::new(); k];
+            return Ok(Some(vec![Vec::new(); k]));
         }
-        if !self.fits(total as u64 * 4) {
-            return CpuPointOps.frustum_crop(points, calib, pairs);
+        if !self.fits(total * 4) {
+            return Ok(None);
+        }
+        let mut offsets = Vec::with_capacity(k);
+        let mut acc = 0u32;
+        for c in &counts {
+            offsets.push(acc);
+            acc += c;
         }
         // Pass 1: each hit's index into its pair's segment.
         b.counts.upload(ctx, bytemuck::cast_slice(&zeros), 0);
         b.offsets.upload(ctx, bytemuck::cast_slice(&offsets), 0);
-        b.indices.upload(ctx, &[], total as u64 * 4);
+        b.indices.upload(ctx, &[], total * 4);
         ctx.queue.write_buffer(&b.params, 0, bytemuck::cast_slice(&[n, kk, 0u32, 1u32]));
         let bg = bind(&*b);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         self.dispatch(&mut enc, &self.crop, &bg, points.len());
-        let flat = ctx.read_u32(enc, b.indices.buf.as_ref().unwrap(), total as usize);
-        offsets
+        let flat = ctx.read_u32(enc, b.indices.buf.as_ref().unwrap(), total as usize)?;
+        Ok(Some(offsets
             .iter()
             .zip(&counts)
             .map(|(&o, &c)| {
@@ -347,16 +402,10 @@ impl PointOps for GpuPointOps {
                 seg.sort_unstable();
                 seg
             })
-            .collect()
+            .collect()))
     }
 
-    fn points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> (Vec<u32>, Vec<i32>) {
-        if points.is_empty() || boxes.is_empty() {
-            return (vec![0; boxes.len()], vec![-1; points.len()]);
-        }
-        if !self.fits((points.len() * 16) as u64) || !self.fits((boxes.len() * 32) as u64) {
-            return CpuPointOps.points_in_boxes(points, boxes);
-        }
+    fn try_points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> Result<(Vec<u32>, Vec<i32>), GpuError> {
         let ctx = &*self.ctx;
         let mut b = self.bufs.lock().unwrap_or_else(|e| e.into_inner());
         let params: Vec<BoxGpu> = boxes
@@ -382,9 +431,9 @@ impl PointOps for GpuPointOps {
         let bg = bind_group(&ctx.device, &self.pib, &bufs);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         self.dispatch(&mut enc, &self.pib, &bg, points.len());
-        let counts = ctx.read_u32(enc, b.counts.buf.as_ref().unwrap(), boxes.len());
+        let counts = ctx.read_u32(enc, b.counts.buf.as_ref().unwrap(), boxes.len())?;
         let enc = ctx.device.create_command_encoder(&Default::default());
-        let first = ctx.read_u32(enc, b.first.buf.as_ref().unwrap(), points.len());
-        (counts, first.into_iter().map(|v| v as i32).collect())
+        let first = ctx.read_u32(enc, b.first.buf.as_ref().unwrap(), points.len())?;
+        Ok((counts, first.into_iter().map(|v| v as i32).collect()))
     }
 }

@@ -4,8 +4,7 @@ use fusion::point_ops::{CpuPointOps, PointOps};
 use geometry::{Box2d, Box3d, View};
 use gpu::{GpuContext, GpuPointOps};
 use rand::{Rng, SeedableRng};
-use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 
 /// The device, or: in CI a loud failure, elsewhere a printed skip.
 fn gpu() -> Option<&'static GpuPointOps> {
@@ -15,7 +14,7 @@ fn gpu() -> Option<&'static GpuPointOps> {
             eprintln!("GPU: {}", ctx.describe());
             Some(GpuPointOps::new(ctx))
         }
-        Err(e) if std::env::var_os("CI").is_some() => panic!("CI must run the GPU tests on a Vulkan driver: {e}"),
+        Err(e) if testdata::in_ci() => panic!("CI must run the GPU tests on a Vulkan driver: {e}"),
         Err(e) => {
             eprintln!("SKIPPED (no usable GPU here, and not CI): {e}");
             None
@@ -24,19 +23,9 @@ fn gpu() -> Option<&'static GpuPointOps> {
     .as_ref()
 }
 
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 fn roots() -> Vec<kitti::KittiRoot> {
-    let mut r = vec![kitti::KittiRoot::new(&repo().join("data/sample")).unwrap()];
-    let shared = std::env::var_os("HLCF_SHARED").map(PathBuf::from).unwrap_or_else(|| repo().join("../shared")).join("data/kitti");
-    if shared.is_dir() {
-        r.push(kitti::KittiRoot::new(&shared).unwrap());
-    } else {
-        assert!(std::env::var_os("CI").is_none(), "{} is absent", shared.display());
-        eprintln!("NOTE: {} is absent: only the shipped frame is checked", shared.display());
-    }
+    let mut r = vec![kitti::KittiRoot::new(&testdata::sample_root()).unwrap()];
+    r.extend(testdata::shared("data/kitti").map(|p| kitti::KittiRoot::new(&p).unwrap()));
     r
 }
 
@@ -120,7 +109,7 @@ fn gpu_equals_cpu_on_real_frames_with_gt_and_random_boxes() {
 #[test]
 fn edge_cases() {
     let Some(g) = gpu() else { return };
-    let root = kitti::KittiRoot::new(&repo().join("data/sample")).unwrap();
+    let root = kitti::KittiRoot::new(&testdata::sample_root()).unwrap();
     let calib = root.calib("000107").unwrap();
     let size = root.left_size("000107").unwrap();
     let points = root.points("000107").unwrap();
@@ -147,16 +136,15 @@ fn edge_cases() {
         assert_same(g, &pts, &calib, &[(whole, whole), (whole.enlarge(-0.5), whole)], &gt, &format!("N = {n}"));
     }
 
-    // N = 2^20 (more points than one dispatch covers: the kernels loop).
+    // N = 2^20 + 12345: more points than one dispatch covers (4096 x 256), so the kernels loop.
     let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-    let big: Vec<[f32; 4]> = (0..1 << 20)
+    let big: Vec<[f32; 4]> = (0..(1 << 20) + 12_345)
         .map(|_| [rng.random_range(-5.0..70.0), rng.random_range(-40.0..40.0), rng.random_range(-3.0..2.0), rng.random_range(0.0..1.0)])
         .collect();
     let pairs = [(whole, whole), (Box2d::new(600.0, 150.0, 700.0, 250.0), Box2d::new(550.0, 150.0, 650.0, 250.0))];
-    let n = assert_same(g, &big, &calib, &pairs, &gt, "N = 2^20");
+    let n = assert_same(g, &big, &calib, &pairs, &gt, "N = 2^20 + 12345");
     assert!(n > 100_000);
 
     // Buffers are reused: a small frame after a big one is still exact.
     assert_same(g, &points[..300], &calib, &pairs, &gt, "small after big");
-    let _ = Arc::strong_count(g.context());
 }

@@ -19,7 +19,7 @@ pub use frame::{read_image, read_image_size, Frame, KittiRoot};
 pub use label::{
     format_objects, object_from_det3d, parse_objects, read_objects, write_objects_atomic, Object, ScoreColumn,
 };
-pub use points::{fov_filter, range_filter, read_points, parse_points, POINT_CLOUD_RANGE};
+pub use points::{fov_filter, parse_points, range_filter, read_points, MAX_COORD, POINT_CLOUD_RANGE};
 pub use split::read_split;
 
 /// Write `contents` to `path` atomically: a temporary file in the same folder, then a rename, so a

@@ -8,6 +8,9 @@ use std::path::Path;
 /// mmdet3d's KITTI point cloud range [x_min, y_min, z_min, x_max, y_max, z_max].
 pub const POINT_CLOUD_RANGE: [f32; 6] = [0.0, -39.68, -3.0, 69.12, 39.68, 1.0];
 
+/// Largest coordinate a point may have, in metres.
+pub const MAX_COORD: f32 = 10_000.0;
+
 /// Read a velodyne `.bin`. Errors name the file: a size that is not a multiple of 16 bytes
 /// (truncated), or a non-finite value (with the point's index).
 pub fn read_points(path: &Path) -> Result<Vec<[f32; 4]>> {
@@ -29,6 +32,12 @@ pub fn parse_points(bytes: &[u8], path: &Path) -> Result<Vec<[f32; 4]>> {
         if let Some(k) = p.iter().position(|v| !v.is_finite()) {
             let name = ["x", "y", "z", "reflectance"][k];
             return Err(Error::file(path, format!("point {i} has a non-finite {name} ({})", p[k])));
+        }
+        // A LiDAR sees a few hundred metres at most; values this large are a corrupt or
+        // misread file (and would overflow f32 products in the point kernels).
+        if let Some(k) = p[..3].iter().position(|v| v.abs() > MAX_COORD) {
+            let name = ["x", "y", "z"][k];
+            return Err(Error::file(path, format!("point {i} has an implausible {name} ({} m; at most {MAX_COORD} m)", p[k])));
         }
         out.push(p);
     }

@@ -37,6 +37,15 @@ fn non_finite_points_are_named_with_their_index() {
 }
 
 #[test]
+fn implausibly_far_points_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let bytes: Vec<u8> = [1.0f32, 2.0, 3.0, 0.5, 4.0, 5.0, 3.0e30, 0.1].iter().flat_map(|v| v.to_le_bytes()).collect();
+    let p = write(d.path(), "far.bin", &bytes);
+    let e = err_of(read_points(&p));
+    assert!(e.contains("far.bin") && e.contains("point 1 has an implausible z"), "{e}");
+}
+
+#[test]
 fn calib_without_p3_or_with_a_short_row() {
     let d = tempfile::tempdir().unwrap();
     let no_p3: String = CALIB.lines().filter(|l| !l.starts_with("P3:")).map(|l| format!("{l}\n")).collect();

@@ -2,32 +2,13 @@
 //! every row of `expected_ap/*.tsv` within 0.01 AP, and the same set of rows.
 //!
 //! The data live outside the repository (`$HLCF_SHARED`, else `<repo>/../shared`). Where they
-//! are absent the test says so and passes, except on CI (`CI=true`), where it fails.
+//! are absent the test says so and passes, except in CI, where it fails.
 
 use kitti::eval::{self, EvalOptions, Metric, OverlapSet};
 use std::path::PathBuf;
 
 fn shared() -> Option<PathBuf> {
-    let p = match std::env::var_os("HLCF_SHARED") {
-        Some(p) => PathBuf::from(p),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared"),
-    };
-    if p.join("data/expected_ap").is_dir() {
-        return Some(p);
-    }
-    let ci = std::env::var("CI").map(|v| v == "true" || v == "1").unwrap_or(false);
-    if ci {
-        panic!("shared data not found at {} (set HLCF_SHARED): CI must run this test", p.display());
-    }
-    // Written to the process's stderr directly, so that it shows even though the test passes
-    // (the test harness captures only print! / eprint!).
-    use std::io::Write;
-    let _ = writeln!(
-        std::io::stderr(),
-        "SKIPPED: shared data not found at {} (set HLCF_SHARED to run the devkit comparison)",
-        p.display()
-    );
-    None
+    testdata::shared("data/expected_ap")?.parent()?.parent().map(PathBuf::from)
 }
 
 fn check(set: &str) {

@@ -4,26 +4,10 @@
 use geometry::{epipolar_distance, fundamental_matrix, iou_2d, View};
 use kitti::KittiRoot;
 use nalgebra::Vector3;
-use std::path::PathBuf;
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-/// ../shared/data/kitti beside the checkout. CI always has it: there its absence fails the test.
-fn shared_kitti() -> Option<KittiRoot> {
-    let p = std::env::var_os("HLCF_SHARED").map(PathBuf::from).unwrap_or_else(|| repo().join("../shared")).join("data/kitti");
-    if p.is_dir() {
-        return Some(KittiRoot::new(&p).unwrap());
-    }
-    assert!(std::env::var_os("CI").is_none(), "CI must run with ../shared beside the checkout: {} is absent", p.display());
-    eprintln!("NOTE: {} is absent: this test only checks the frame shipped in data/sample", p.display());
-    None
-}
 
 fn roots() -> Vec<KittiRoot> {
-    let mut r = vec![KittiRoot::new(&repo().join("data/sample")).unwrap()];
-    r.extend(shared_kitti());
+    let mut r = vec![KittiRoot::new(&testdata::sample_root()).unwrap()];
+    r.extend(testdata::shared("data/kitti").map(|p| KittiRoot::new(&p).unwrap()));
     r
 }
 
@@ -110,7 +94,7 @@ fn lidar_camera_round_trips_are_exact() {
 
 #[test]
 fn fov_crop_keeps_only_points_seen_by_image_2() {
-    let root = KittiRoot::new(&repo().join("data/sample")).unwrap();
+    let root = KittiRoot::new(&testdata::sample_root()).unwrap();
     let frame = root.frame("000107").unwrap();
     let size = frame.left_size();
     let fov = kitti::fov_filter(&frame.points, &frame.calib, size);

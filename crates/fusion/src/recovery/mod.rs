@@ -33,7 +33,9 @@ pub struct RecoveryConfig {
     /// A recovered box is kept when max(IoU_left, IoU_right) > tau_r. Release: 0.3.
     pub tau_r: f64,
     /// Class prior of the probabilistic ensemble (s_l * s_r / prior when the views agree).
-    /// Release: 1/3.
+    /// Release: 1/3. Not a key of its own in the TOML: the pipeline sets it from
+    /// `semantic.prior`, so that one prior serves both ensembles.
+    #[serde(skip)]
     pub prior: f64,
     /// Car boxes pair only with Car boxes (gated entries cost max + 1). Release: true.
     pub class_gate: bool,

@@ -3,30 +3,23 @@
 #![allow(dead_code)]
 
 use geometry::{Box3d, Calib, Class, Det2d, ImageSize, View};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-/// The workspace root (two levels above this crate).
-pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-/// A KITTI root holding frame `id`: `HLCF_KITTI_ROOT` if set, else the committed sample
-/// (data/sample), else the shared development data (../shared/data/kitti).
-pub fn kitti_root_with(id: &str) -> kitti::KittiRoot {
-    let mut cands: Vec<PathBuf> = Vec::new();
-    if let Ok(p) = std::env::var("HLCF_KITTI_ROOT") {
-        cands.push(PathBuf::from(p));
-    }
-    cands.push(workspace_root().join("data/sample"));
-    cands.push(workspace_root().join("../shared/data/kitti"));
+/// A KITTI root holding frame `id`: the committed sample (data/sample), else the shared
+/// development data (../shared/data/kitti); `None` (with a note) when neither has it, outside CI.
+pub fn kitti_root_with(id: &str) -> Option<kitti::KittiRoot> {
+    let mut cands: Vec<PathBuf> = vec![testdata::sample_root()];
+    cands.extend(testdata::shared("data/kitti"));
     for c in &cands {
         if let Ok(r) = kitti::KittiRoot::new(c) {
             if r.path("velodyne", id, "bin").exists() {
-                return r;
+                return Some(r);
             }
         }
     }
-    panic!("no KITTI root with frame {id} among {cands:?} (set HLCF_KITTI_ROOT)");
+    assert!(!testdata::in_ci(), "no KITTI root with frame {id} among {cands:?}");
+    eprintln!("NOTE: frame {id} is not available here: skipped");
+    None
 }
 
 /// One ground-truth object of the three classes, with its two image boxes.

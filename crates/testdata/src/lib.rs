@@ -1,0 +1,32 @@
+//! Where tests and benchmarks find their data: the repository (and its shipped sample frame) and
+//! `../shared` beside the checkout (or `$HLCF_SHARED`), which holds the real KITTI development
+//! data. CI always has `../shared`: there (`CI` set) its absence fails the test; elsewhere the
+//! test says so on stderr and checks what it can without it.
+
+use std::path::PathBuf;
+
+/// The workspace root.
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// The shipped sample: a KITTI root holding frame 000107 (stereo).
+pub fn sample_root() -> PathBuf {
+    repo().join("data/sample")
+}
+
+pub fn in_ci() -> bool {
+    std::env::var_os("CI").is_some()
+}
+
+/// `rel` inside the shared folder, or `None` (with a note) where it is absent outside CI.
+pub fn shared(rel: &str) -> Option<PathBuf> {
+    let root = std::env::var_os("HLCF_SHARED").map(PathBuf::from).unwrap_or_else(|| repo().join("../shared"));
+    let p = root.join(rel);
+    if p.exists() {
+        return Some(p);
+    }
+    assert!(!in_ci(), "CI runs with ../shared beside the checkout, but {} is absent", p.display());
+    eprintln!("NOTE: {} is absent (set HLCF_SHARED): the checks that need it are skipped", p.display());
+    None
+}
