@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod demo_cmd;
 mod device;
 mod eval_cmd;
 mod fuse_cmd;
@@ -17,6 +18,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The main job on the shipped sample: fuse real published detections of KITTI 000107 and draw them.
+    Demo(demo_cmd::Args),
     /// What a frame holds: point count, image sizes, objects by class.
     Info(info_cmd::Args),
     /// Draw a frame: the left image with projected 3D boxes above a bird's-eye view.
@@ -36,6 +39,7 @@ fn main() {
     }
     let cli = Cli::parse();
     let res = match cli.command {
+        Command::Demo(a) => demo_cmd::run(a),
         Command::Info(a) => info_cmd::run(a),
         Command::Viz(a) => viz::run(a),
         Command::Eval(a) => eval_cmd::run(a),
