@@ -29,8 +29,11 @@ impl std::fmt::Display for GpuError {
 }
 impl std::error::Error for GpuError {}
 
-/// The process's GPU device and queue.
+/// The process's GPU device and queue. `instance` and `adapter` are kept so that Burn's wgpu
+/// runtime can be handed this same device (`burn::tensor::wgpu::WgpuSetup`): one GPU context.
 pub struct GpuContext {
+    pub instance: wgpu::Instance,
+    pub adapter: wgpu::Adapter,
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
@@ -64,7 +67,7 @@ impl GpuContext {
             ..Default::default()
         }))
         .map_err(|e| GpuError(format!("cannot open {} ({:?}): {e}", info.name, info.backend)))?;
-        let ctx = Arc::new(GpuContext { device, queue, info, limits });
+        let ctx = Arc::new(GpuContext { instance, adapter, device, queue, info, limits });
         ctx.self_check()?;
         Ok(ctx)
     }
