@@ -135,14 +135,7 @@ impl Rgb {
 }
 
 fn txt_ids(dir: &Path) -> Result<BTreeSet<String>> {
-    let rd = std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))?;
-    Ok(rd
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            let p = e.path();
-            (p.extension()? == "txt").then(|| p.file_stem().map(|s| s.to_string_lossy().into_owned()))?
-        })
-        .collect())
+    Ok(kitti::list_ids(dir)?.into_iter().collect())
 }
 
 /// KITTI's image_2 size per recording day, recognised by P2's focal length.

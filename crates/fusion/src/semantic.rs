@@ -47,15 +47,19 @@ pub fn fuse(lidar: Labelled, left: Option<Labelled>, right: Option<Labelled>, pr
             (true, true) => Labelled::new(c3, s3 * l.score * r.score / (prior * prior)),
             (true, false) => Labelled::new(c3, s3 * l.score / prior),
             (false, true) => Labelled::new(c3, s3 * r.score / prior),
-            (false, false) => {
-                if l.class == r.class {
-                    Labelled::new(l.class, l.score * r.score / prior)
-                } else if r.score > l.score {
-                    r
-                } else {
-                    l
-                }
-            }
+            (false, false) => fuse_views(l, r, prior),
         },
+    }
+}
+
+/// The two image views alone (also Detection Recovery's rule): they agree -> that label with
+/// `sl * sr / prior`; they differ -> the more confident view (the left one on a tie).
+pub fn fuse_views(l: Labelled, r: Labelled, prior: f64) -> Labelled {
+    if l.class == r.class {
+        Labelled::new(l.class, l.score * r.score / prior)
+    } else if r.score > l.score {
+        r
+    } else {
+        l
     }
 }

@@ -86,20 +86,7 @@ impl KittiRoot {
 
     /// Frame ids present in `calib/`, sorted.
     pub fn frame_ids(&self) -> Result<Vec<String>> {
-        let dir = self.split_dir.join("calib");
-        let rd = std::fs::read_dir(&dir).map_err(|e| Error::file(&dir, format!("cannot list: {e}")))?;
-        let mut ids: Vec<String> = rd
-            .filter_map(|e| e.ok())
-            .filter_map(|e| {
-                let p = e.path();
-                if p.extension()? != "txt" {
-                    return None;
-                }
-                Some(p.file_stem()?.to_string_lossy().into_owned())
-            })
-            .collect();
-        ids.sort();
-        Ok(ids)
+        crate::list_ids(&self.split_dir.join("calib"))
     }
 }
 

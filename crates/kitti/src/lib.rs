@@ -20,7 +20,7 @@ pub use label::{
     format_objects, object_from_det3d, parse_objects, read_objects, write_objects_atomic, Object, ScoreColumn,
 };
 pub use points::{fov_filter, parse_points, range_filter, read_points, MAX_COORD, POINT_CLOUD_RANGE};
-pub use split::read_split;
+pub use split::{list_ids, read_split};
 
 /// Write `contents` to `path` atomically: a temporary file in the same folder, then a rename, so a
 /// reader never sees half a file and an interrupted run leaves the old file intact.

@@ -6,13 +6,9 @@ use geometry::{iou_2d, Box2d, Box3d, Calib, Class, Det2d, ImageSize, View};
 /// `s_l * s_r / prior`; they disagree -> the label and score of the more confident view
 /// (the left one on a tie).
 pub fn label_and_score(left: &Det2d, right: &Det2d, prior: f64) -> (Class, f64) {
-    if left.class == right.class {
-        (left.class, left.score * right.score / prior)
-    } else if left.score >= right.score {
-        (left.class, left.score)
-    } else {
-        (right.class, right.score)
-    }
+    use crate::semantic::{fuse_views, Labelled};
+    let f = fuse_views(Labelled::new(left.class, left.score), Labelled::new(right.class, right.score), prior);
+    (f.class, f.score)
 }
 
 /// IoU of the box's projection into each view with that view's ORIGINAL image box: unclamped

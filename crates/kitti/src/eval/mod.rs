@@ -316,21 +316,7 @@ pub fn load_frames(gt_dir: &Path, pred_dir: &Path, split: Option<&Path>, no_scor
             }
             ids
         }
-        None => {
-            let rd = std::fs::read_dir(gt_dir).map_err(|e| Error::file(gt_dir, format!("cannot list: {e}")))?;
-            let mut ids = Vec::new();
-            for e in rd {
-                let e = e.map_err(|e| Error::file(gt_dir, format!("cannot list: {e}")))?;
-                let name = e.file_name().to_string_lossy().into_owned();
-                if let Some(stem) = name.strip_suffix(".txt") {
-                    if e.path().is_file() {
-                        ids.push(stem.to_string());
-                    }
-                }
-            }
-            ids.sort();
-            ids
-        }
+        None => crate::list_ids(gt_dir)?,
     };
     let score = if no_score { ScoreColumn::Optional } else { ScoreColumn::Required };
     let loaded: Vec<Result<EvalFrame>> = ids
