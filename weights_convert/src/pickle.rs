@@ -123,6 +123,8 @@ pub const INERT_GLOBALS: &[&str] = &[
     "copyreg._reconstructor",
     "builtins.object",
     "mmengine.logging.history_buffer.HistoryBuffer",
+    // `torch.__version__` as mmengine and plain torch.save write it into meta (a str subclass).
+    "torch.torch_version.TorchVersion",
 ];
 
 /// An allowed global: a tag, never a callable.

@@ -1,1 +1,29 @@
-//! Networks as Burn modules. PointPillars is being built (issue 6); nothing here yet.
+//! hlcf's networks as Burn modules. Generic over the device: `Device::flex()` (CPU) or
+//! `Device::wgpu(..)` (lavapipe in CI).
+//!
+//! - [`pointpillars`]: the LiDAR branch (mmdet3d PointPillars, KITTI 3 classes).
+
+pub mod pointpillars;
+
+pub use pointpillars::{PointPillars, PointPillarsConfig};
+
+use std::path::Path;
+
+/// Errors of the models crate.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("config: {0}")]
+    Config(String),
+    #[error("weights: {0}")]
+    Weights(String),
+    #[error("backend: {0}")]
+    Backend(String),
+}
+
+impl Error {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        Error::Io { path: path.display().to_string(), source }
+    }
+}

@@ -1,0 +1,198 @@
+//! Numerical parity with mmdet3d 1.4.0 on the committed tiny fixture (tests/fixtures/pointpillars,
+//! made by tools/mmdet3d_reference): the same weights and points through the Burn model on flex
+//! (CPU) and on wgpu give
+//! - voxels, point counts and (z, y, x) coordinates: exactly equal;
+//! - pfn_out, canvas, backbone_out_i, neck_out, cls_score, bbox_pred, dir_cls_pred: relative error
+//!   max|a - b| / max|b| over each tensor <= 1e-4;
+//! - final boxes: the same number, each reference box has a Rust box of the same label with 3D
+//!   IoU > 0.99, yaw within 1e-3 (mod 2 pi) and score within 1e-4.
+//!
+//! The full-size stock model (/work/pp_full, not committed) is the #[ignore]d `full_size_parity`:
+//!     CARGO_TARGET_DIR=/var/cache/hlcf/target cargo test --release -p hlcf-models --test pointpillars_parity -- --ignored --nocapture
+
+mod common;
+use burn::tensor::Device;
+use common::*;
+use models::pointpillars::{to_vec, PointPillars, PointPillarsConfig, RawBox};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+pub const FEATURE_TOL: f64 = 1e-4;
+
+pub struct Fixture {
+    pub name: String,
+    pub cfg: PointPillarsConfig,
+    pub io: BTreeMap<String, St>,
+    pub weights: PathBuf,
+    _tmp: Option<tempfile::TempDir>,
+}
+
+fn tiny_dir() -> PathBuf {
+    repo().join("tests/fixtures/pointpillars")
+}
+
+/// The tiny fixture, or None (a loud failure in CI) when it is not there.
+fn tiny() -> Option<Fixture> {
+    let dir = tiny_dir();
+    let need = ["tiny.pth", "tiny_config.json", "tiny_io.safetensors"];
+    if let Some(missing) = need.iter().find(|f| !dir.join(f).is_file()) {
+        assert!(std::env::var_os("CI").is_none(), "{} is absent", dir.join(missing).display());
+        eprintln!("SKIPPED: {} is absent", dir.join(missing).display());
+        return None;
+    }
+    Some(load_fixture("tiny", &dir, "tiny"))
+}
+
+fn load_fixture(name: &str, dir: &Path, stem: &str) -> Fixture {
+    let cfg = PointPillarsConfig::from_json_file(&dir.join(format!("{stem}_config.json"))).expect("config");
+    let io = read_safetensors(&dir.join(format!("{stem}_io.safetensors")));
+    let (weights, tmp) = weights_for(dir, stem);
+    Fixture { name: name.into(), cfg, io, weights, _tmp: tmp }
+}
+
+/// The checkpoint `<stem>.pth` converted to safetensors with mmdet3d names by weights_convert,
+/// into a temporary folder. `HLCF_PP_WEIGHTS_DIR=<dir>` takes `<dir>/<stem>.safetensors` instead
+/// (weights converted by other means).
+fn weights_for(dir: &Path, stem: &str) -> (PathBuf, Option<tempfile::TempDir>) {
+    if let Some(d) = std::env::var_os("HLCF_PP_WEIGHTS_DIR") {
+        let p = PathBuf::from(d).join(format!("{stem}.safetensors"));
+        eprintln!("NOTE: weights from {} (HLCF_PP_WEIGHTS_DIR), not converted by weights_convert", p.display());
+        return (p, None);
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join(format!("{stem}.safetensors"));
+    convert_pth(&dir.join(format!("{stem}.pth")), &dir.join(format!("{stem}_keys.tsv")), &out);
+    (out, Some(tmp))
+}
+
+/// weights_convert's library: the key list next to the checkpoint (a reduced model), else the
+/// stock contract.
+fn convert_pth(pth: &Path, keys: &Path, out: &Path) {
+    let model = weights_convert::Model::PointPillarsKitti3Class;
+    let contract = if keys.is_file() { model.contract_from_file(keys).expect("key list") } else { model.contract() };
+    // The generator's meta holds `torch.__version__` (a TorchVersion), an inert meta class the
+    // converter accepts by default.
+    weights_convert::convert(pth, &contract, out).expect("convert");
+}
+
+fn check_features(f: &Fixture, m: &PointPillars, dev_name: &str) {
+    let points: Vec<[f32; 4]> = f.io["points"].to_f32().chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+    let vox = m.voxelize(&points);
+
+    // voxels: exact
+    let ref_np: Vec<i64> = f.io["num_points"].to_i64();
+    let ref_coors: Vec<i64> = f.io["coors"].to_i64();
+    let ref_vox = f.io["voxels"].to_f32();
+    assert_eq!(vox.len(), ref_np.len(), "{}: number of pillars", f.name);
+    assert_eq!(vox.num_points.iter().map(|&n| n as i64).collect::<Vec<_>>(), ref_np, "num_points");
+    let cols = f.io["coors"].shape[1];
+    for (v, c) in vox.coors.iter().enumerate() {
+        let r = &ref_coors[v * cols + cols - 3..v * cols + cols];
+        assert_eq!([c[0] as i64, c[1] as i64, c[2] as i64], [r[0], r[1], r[2]], "coors of pillar {v}");
+    }
+    assert_eq!(f.io["voxels"].shape[1], m.config.max_num_points);
+    assert!(vox.features == ref_vox, "voxel point features differ");
+    println!("[{} {dev_name}] voxels: {} pillars, {} points, coordinates and features identical", f.name, vox.len(), points.len());
+
+    // intermediates
+    let it = m.forward_all(&vox);
+    let mut worst = 0.0f64;
+    let mut cmp = |key: &str, t: Vec<f32>, shape: Vec<usize>| {
+        let Some(r) = f.io.get(key) else {
+            println!("[{} {dev_name}] {key}: not in the fixture", f.name);
+            return;
+        };
+        let rs: Vec<usize> = r.shape.clone();
+        assert_eq!(shape.iter().product::<usize>(), rs.iter().product::<usize>(), "{key}: shape {shape:?} vs {rs:?}");
+        let (rel, abs) = rel_err(&t, &r.to_f32());
+        println!("[{} {dev_name}] {key:14} {rs:?}: max|d| {abs:.3e}, max|d|/max|ref| {rel:.3e}", f.name);
+        worst = worst.max(rel);
+        assert!(rel <= FEATURE_TOL, "{key}: relative error {rel:.3e} > {FEATURE_TOL:e}");
+    };
+    let dims = |s: [usize; 4]| s.to_vec();
+    cmp("pfn_out", to_vec(it.pfn_out.clone()).unwrap(), it.pfn_out.dims().to_vec());
+    cmp("canvas", to_vec(it.canvas.clone()).unwrap(), dims(it.canvas.dims()));
+    for (i, b) in it.backbone_out.iter().enumerate() {
+        cmp(&format!("backbone_out_{i}"), to_vec(b.clone()).unwrap(), dims(b.dims()));
+    }
+    cmp("neck_out", to_vec(it.neck_out.clone()).unwrap(), dims(it.neck_out.dims()));
+    cmp("cls_score", to_vec(it.head.cls_score.clone()).unwrap(), dims(it.head.cls_score.dims()));
+    cmp("bbox_pred", to_vec(it.head.bbox_pred.clone()).unwrap(), dims(it.head.bbox_pred.dims()));
+    cmp("dir_cls_pred", to_vec(it.head.dir_cls_pred.clone()).unwrap(), dims(it.head.dir_cls_pred.dims()));
+    println!("[{} {dev_name}] worst relative error of the features: {worst:.3e}", f.name);
+
+    if let Some(a) = f.io.get("anchors") {
+        let ra = a.to_f32();
+        let mine: Vec<f32> = m.anchors().iter().flatten().copied().collect();
+        let (rel, abs) = rel_err(&mine, &ra);
+        println!("[{} {dev_name}] anchors {:?}: max|d| {abs:.3e} (rel {rel:.3e})", f.name, a.shape);
+        assert!(abs <= 1e-4, "anchors differ by {abs}");
+    }
+
+    // final boxes, from the Rust head outputs
+    let dets = m.postprocess(&m.head_maps(it.head).unwrap());
+    check_boxes(f, &dets, dev_name);
+}
+
+fn check_boxes(f: &Fixture, dets: &[RawBox], dev_name: &str) {
+    let rb = f.io["boxes"].to_f32();
+    let rs = f.io["scores"].to_f32();
+    let rl = f.io["labels"].to_i64();
+    let k = rs.len();
+    let mut used = vec![false; dets.len()];
+    let mut worst_iou = 1.0f64;
+    let mut worst_score = 0.0f64;
+    for i in 0..k {
+        let b = &rb[i * 7..i * 7 + 7];
+        let rbox = geometry::Box3d { x: b[0] as f64, y: b[1] as f64, z: b[2] as f64, l: b[3] as f64, w: b[4] as f64, h: b[5] as f64, yaw: b[6] as f64 };
+        let best = dets
+            .iter()
+            .enumerate()
+            .filter(|(j, d)| !used[*j] && d.label as i64 == rl[i])
+            .map(|(j, d)| (j, geometry::iou_3d(&rbox, &d.to_det3d().unwrap().bbox), d))
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        let Some((j, iou, d)) = best else { panic!("reference box {i} (label {}) has no Rust box", rl[i]) };
+        used[j] = true;
+        let dyaw = geometry::wrap_angle(d.bbox[6] as f64 - b[6] as f64).abs();
+        let ds = (d.score as f64 - rs[i] as f64).abs();
+        worst_iou = worst_iou.min(iou);
+        worst_score = worst_score.max(ds);
+        assert!(iou > 0.99 && dyaw < 1e-3 && ds <= 1e-4, "box {i}: IoU {iou}, yaw diff {dyaw}, score diff {ds}: ref {b:?} {} vs {:?}", rs[i], d);
+    }
+    assert_eq!(dets.len(), k, "{} Rust boxes vs {k} reference boxes", dets.len());
+    println!("[{} {dev_name}] boxes: {k} reference, {} Rust; worst 3D IoU {worst_iou:.6}, worst |score diff| {worst_score:.2e}", f.name, dets.len());
+}
+
+fn run(f: &Fixture, dev: &Device, dev_name: &str) {
+    let m = PointPillars::load(f.cfg.clone(), &f.weights, dev).expect("load the converted weights");
+    check_features(f, &m, dev_name);
+}
+
+#[test]
+fn tiny_parity_flex() {
+    let Some(f) = tiny() else { return };
+    run(&f, &Device::flex(), "flex");
+}
+
+#[test]
+fn tiny_parity_wgpu() {
+    let Some(f) = tiny() else { return };
+    let Some(dev) = wgpu_device() else { return };
+    run(&f, &dev, "wgpu");
+}
+
+/// The stock model on /work/pp_full (or $HLCF_PP_FULL): prints the same comparisons.
+#[test]
+#[ignore]
+fn full_size_parity() {
+    let dir = std::env::var_os("HLCF_PP_FULL").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/work/pp_full"));
+    if !dir.is_dir() {
+        eprintln!("SKIPPED: {} is absent", dir.display());
+        return;
+    }
+    let f = load_fixture("full", &dir, "full");
+    run(&f, &Device::flex(), "flex");
+    if let Some(dev) = wgpu_device() {
+        run(&f, &dev, "wgpu");
+    }
+}
