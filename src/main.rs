@@ -7,6 +7,7 @@ mod device;
 mod eval_cmd;
 mod fuse_cmd;
 mod info_cmd;
+mod lidar_cmd;
 mod viz;
 
 #[derive(Parser)]
@@ -24,6 +25,8 @@ enum Command {
     Info(info_cmd::Args),
     /// Draw a frame: the left image with projected 3D boxes above a bird's-eye view.
     Viz(viz::Args),
+    /// The LiDAR branch alone: PointPillars (mmdet3d weights) over a KITTI root.
+    Lidar(lidar_cmd::Args),
     /// KITTI evaluation, identical to the official devkit (R11 and R40).
     Eval(eval_cmd::Args),
     /// Fuse any LiDAR detector's 3D boxes with any RGB detector's 2D boxes.
@@ -42,6 +45,7 @@ fn main() {
         Command::Demo(a) => demo_cmd::run(a),
         Command::Info(a) => info_cmd::run(a),
         Command::Viz(a) => viz::run(a),
+        Command::Lidar(a) => lidar_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Fuse(a) => fuse_cmd::run(a),
     };

@@ -1,0 +1,93 @@
+//! `hlcf lidar`: the LiDAR branch alone (PointPillars) over a KITTI root, KITTI result files out.
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use kitti::KittiRoot;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// KITTI object root (the folder holding training/, or training/ itself).
+    #[arg(long)]
+    data: PathBuf,
+    /// PointPillars weights: a .safetensors written by weights_convert, or mmdet3d's .pth
+    /// checkpoint itself (converted in memory, with the same checks).
+    #[arg(long)]
+    weights: PathBuf,
+    /// The model's config as JSON (the mmdet3d reference generator's `*_config.json`); default:
+    /// the stock KITTI 3-class PointPillars.
+    #[arg(long)]
+    model_config: Option<PathBuf>,
+    /// The key list (`key<TAB>[shape]` lines) a .pth must match; default: the stock model's.
+    #[arg(long)]
+    keys: Option<PathBuf>,
+    /// Output folder for <id>.txt KITTI result files.
+    #[arg(long)]
+    out: PathBuf,
+    /// ImageSets file of the frames to run; default: every frame of calib/.
+    #[arg(long)]
+    split: Option<PathBuf>,
+    /// Keep boxes with at least these scores (Pedestrian, Cyclist, Car): the release's values.
+    #[arg(long, value_delimiter = ',', default_values_t = [0.2, 0.3, 0.3])]
+    score_thresholds: Vec<f64>,
+    /// `auto` (the GPU through wgpu when a working one is found, else the CPU with a notice),
+    /// `gpu` or `cpu`.
+    #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
+    device: crate::device::DeviceChoice,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    if args.score_thresholds.len() != 3 {
+        anyhow::bail!("--score-thresholds takes three values (Pedestrian, Cyclist, Car)");
+    }
+    let root = KittiRoot::new(&args.data)?;
+    let ids = match &args.split {
+        Some(s) => kitti::read_split(s)?,
+        None => root.frame_ids()?,
+    };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let device = crate::device::burn_device(args.device)?;
+    let config = match &args.model_config {
+        Some(p) => models::PointPillarsConfig::from_json_file(p)?,
+        None => models::PointPillarsConfig::kitti_3class(),
+    };
+    let weights = crate::device::pointpillars_weights(&args.weights, args.keys.as_deref())?;
+    let model = models::PointPillars::load_bytes(config, weights, &device)
+        .with_context(|| format!("loading {}", args.weights.display()))?;
+
+    let pb = ProgressBar::new(ids.len() as u64);
+    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} frames {elapsed} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    let (mut failed, mut boxes) = (0usize, 0usize);
+    for id in &ids {
+        let res = (|| -> Result<usize> {
+            let calib = root.calib(id)?;
+            let size = root.left_size(id)?;
+            let points = root.points(id)?;
+            let fov = kitti::fov_filter(&points, &calib, size);
+            let input = kitti::range_filter(&fov, &kitti::POINT_CLOUD_RANGE);
+            let dets = model.detect(&input).with_context(|| format!("frame {id}"))?;
+            let objects: Vec<kitti::Object> = dets
+                .iter()
+                .filter(|d| d.score >= args.score_thresholds[d.class.index()])
+                .map(|d| kitti::object_from_det3d(d, &calib, size))
+                .collect();
+            kitti::write_objects_atomic(&args.out.join(format!("{id}.txt")), &objects)?;
+            Ok(objects.len())
+        })();
+        match res {
+            Ok(n) => boxes += n,
+            Err(e) => {
+                failed += 1;
+                pb.suspend(|| eprintln!("error: frame {id}: {e:#}"));
+                let _ = std::fs::remove_file(args.out.join(format!("{id}.txt")));
+            }
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    println!("{} of {} frames into {}: {boxes} boxes", ids.len() - failed, ids.len(), args.out.display());
+    if failed > 0 {
+        anyhow::bail!("{failed} frames failed (see above)");
+    }
+    Ok(())
+}
