@@ -5,8 +5,11 @@
 //! Under lavapipe the "GPU" is software Vulkan on the same two cores; on a machine with a GPU
 //! and its Vulkan driver the same command measures the real device (WGPU_ADAPTER_NAME picks one).
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 use fusion::point_ops::{CpuPointOps, PointOps};
-use geometry::{Box2d, Box3d, View};
+use geometry::{Box2d, Box3d};
 use gpu::{GpuContext, GpuPointOps};
 use std::time::Instant;
 
@@ -25,15 +28,7 @@ fn inputs() -> Vec<Input> {
         let calib = root.calib(&id).unwrap();
         let size = root.left_size(&id).unwrap();
         let labels = root.labels(&id).unwrap().unwrap_or_default();
-        let mut pairs = Vec::new();
-        let mut boxes = Vec::new();
-        for o in labels.iter().filter(|o| o.class().is_some()) {
-            let b = o.box3d(&calib);
-            boxes.push(b);
-            if let Some(r) = calib.project_box(View::Right, &b, size) {
-                pairs.push((o.bbox.enlarge(0.05), r.enlarge(0.05)));
-            }
-        }
+        let (pairs, boxes) = common::gt_inputs(&labels, &calib, size);
         out.push(Input { points: root.points(&id).unwrap(), calib, pairs, boxes });
     }
     out

@@ -1,7 +1,9 @@
 //! The WGSL kernels on wgpu (lavapipe in CI) agree exactly with the CPU twin in the fusion crate.
 
+mod common;
+
 use fusion::point_ops::{CpuPointOps, PointOps};
-use geometry::{Box2d, Box3d, View};
+use geometry::{Box2d, Box3d};
 use gpu::{GpuContext, GpuPointOps};
 use rand::{Rng, SeedableRng};
 use std::sync::OnceLock;
@@ -65,16 +67,7 @@ fn gpu_equals_cpu_on_real_frames_with_gt_and_random_boxes() {
             let size = root.left_size(&id).unwrap();
             let points = root.points(&id).unwrap();
             let labels = root.labels(&id).unwrap().unwrap();
-            // GT: label box on the left, the 3D box's projection on the right, both enlarged 5%.
-            let mut pairs = Vec::new();
-            let mut boxes = Vec::new();
-            for o in labels.iter().filter(|o| o.class().is_some()) {
-                let b = o.box3d(&calib);
-                boxes.push(b);
-                if let Some(r) = calib.project_box(View::Right, &b, size) {
-                    pairs.push((o.bbox.enlarge(0.05), r.enlarge(0.05)));
-                }
-            }
+            let (pairs, boxes) = common::gt_inputs(&labels, &calib, size);
             let hits = assert_same(g, &points, &calib, &pairs, &boxes, &format!("{id} GT"));
             assert!(hits > 0, "{id}: the GT boxes must hold points");
             // 1000 random 2D pairs (some past the image border) and 1000 random 3D boxes.
