@@ -54,6 +54,11 @@ pub fn run(args: Args) -> Result<()> {
     let weights = crate::device::pointpillars_weights(&args.weights, args.keys.as_deref())?;
     let model = models::PointPillars::load_bytes(config, weights, &device)
         .with_context(|| format!("loading {}", args.weights.display()))?;
+    eprintln!("PointPillars: {}", match model.engine() {
+        models::pointpillars::Engine::Host => "the CPU's host engine",
+        models::pointpillars::Engine::Burn if device == burn::tensor::Device::flex() => "Burn on the CPU (flex)",
+        models::pointpillars::Engine::Burn => "Burn on the GPU (wgpu)",
+    });
 
     let pb = ProgressBar::new(ids.len() as u64);
     pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} frames {elapsed} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));

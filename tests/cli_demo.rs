@@ -6,7 +6,7 @@ use std::process::Command;
 fn demo_fuses_the_shipped_detections_and_draws_them() {
     let d = tempfile::tempdir().unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_hlcf"))
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .current_dir(testdata::repo())
         .args(["demo", "--out"])
         .arg(d.path())
         .output()

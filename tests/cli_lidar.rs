@@ -9,7 +9,7 @@ fn lidar_branch_writes_kitti_results_from_an_mmdet3d_checkpoint() {
     let d = tempfile::tempdir().unwrap();
     let fx = "tests/fixtures/pointpillars";
     let out = Command::new(env!("CARGO_BIN_EXE_hlcf"))
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .current_dir(testdata::repo())
         .args(["lidar", "--data", "data/sample", "--split", "data/sample/ImageSets/sample.txt", "--device", "cpu"])
         .args(["--weights", &format!("{fx}/tiny.pth"), "--model-config", &format!("{fx}/tiny_config.json")])
         .args(["--keys", &format!("{fx}/tiny_keys.tsv"), "--score-thresholds", "0,0,0", "--out"])
@@ -29,7 +29,7 @@ fn lidar_branch_writes_kitti_results_from_an_mmdet3d_checkpoint() {
     }
     // The stock key list refuses the tiny checkpoint, naming what does not fit.
     let bad = Command::new(env!("CARGO_BIN_EXE_hlcf"))
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .current_dir(testdata::repo())
         .args(["lidar", "--data", "data/sample", "--device", "cpu", "--weights", &format!("{fx}/tiny.pth"), "--out"])
         .arg(d.path().join("x"))
         .output()

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    testdata::repo()
 }
 
 fn hlcf(args: &[&str]) -> std::process::Output {

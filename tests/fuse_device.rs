@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    testdata::repo()
 }
 
 /// LiDAR input: the GT of 000107 without cars 1 and 4; 2D input: every car, left = label box,

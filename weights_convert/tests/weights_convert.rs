@@ -17,7 +17,7 @@ use weights_convert::{
 };
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
+    testdata::package_dir()
         .join("tests/fixtures")
         .join(name)
 }

@@ -9,7 +9,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 fn fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/eval")
+    testdata::repo().join("tests/fixtures/eval")
 }
 
 /// Unpack `<id>\t<line>` lines into `dir/<id>.txt`; `ids` get a file even when they have no line.

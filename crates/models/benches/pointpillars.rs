@@ -1,14 +1,16 @@
 //! One full-size PointPillars forward (KITTI 3-class config) on frame 000107 of data/sample,
-//! FOV- and range-cropped, on flex (CPU) and on wgpu; median of a few runs, ms per frame.
+//! FOV- and range-cropped: the host engine (CPU, the default there), Burn on flex (CPU) and
+//! Burn on wgpu; median of a few runs, ms per frame, and the ratios to the host engine.
 //!
 //! Weights: `HLCF_PP_WEIGHTS=<file.safetensors>` (mmdet3d names), else random ones (the time of
 //! the network does not depend on its values; post-processing sees at most nms_pre boxes).
-//! `HLCF_PP_BENCH_RUNS` sets the timed runs (default 5), after one warm-up run.
+//! `HLCF_PP_BENCH_RUNS` sets the timed runs (default 5), after one warm-up run;
+//! `HLCF_PP_BENCH_ENGINES` which to run (default `host,flex,wgpu`).
 //!
 //!     CARGO_TARGET_DIR=/var/cache/hlcf/target cargo bench -p hlcf-models --bench pointpillars
 
 use burn::tensor::Device;
-use models::pointpillars::{PointPillars, PointPillarsConfig};
+use models::pointpillars::{Engine, PointPillars, PointPillarsConfig};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -18,16 +20,17 @@ fn median(mut v: Vec<f64>) -> f64 {
     if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }
 
-fn model(device: &Device) -> PointPillars {
+fn model(device: &Device, engine: Engine) -> PointPillars {
     let cfg = PointPillarsConfig::kitti_3class();
-    match std::env::var_os("HLCF_PP_WEIGHTS") {
+    let m = match std::env::var_os("HLCF_PP_WEIGHTS") {
         Some(p) => PointPillars::load(cfg, PathBuf::from(p).as_path(), device).expect("load weights"),
         None => PointPillars::new_random(cfg, device).expect("model"),
-    }
+    };
+    m.with_engine(engine).expect("engine")
 }
 
-fn bench(name: &str, device: &Device, points: &[[f32; 4]], runs: usize) -> Option<f64> {
-    let m = model(device);
+fn bench(name: &str, device: &Device, engine: Engine, points: &[[f32; 4]], runs: usize) -> Option<f64> {
+    let m = model(device, engine);
     let t0 = Instant::now();
     let first = m.detect_raw(points).expect("detect");
     let cold = t0.elapsed().as_secs_f64() * 1e3;
@@ -38,7 +41,7 @@ fn bench(name: &str, device: &Device, points: &[[f32; 4]], runs: usize) -> Optio
         let t = Instant::now();
         let v = m.voxelize(points);
         let t_vox = t.elapsed().as_secs_f64() * 1e3;
-        let maps = m.head_maps(m.forward(&v)).expect("forward");
+        let maps = m.run(&v).expect("forward");
         let t_net = t.elapsed().as_secs_f64() * 1e3 - t_vox;
         let dets = m.postprocess(&maps);
         let total = t.elapsed().as_secs_f64() * 1e3;
@@ -61,7 +64,7 @@ fn bench(name: &str, device: &Device, points: &[[f32; 4]], runs: usize) -> Optio
 }
 
 fn main() {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data/sample");
+    let root = testdata::sample_root();
     let kitti = kitti::KittiRoot::new(&root).expect("data/sample");
     let id = "000107";
     let raw = kitti.points(id).expect("points");
@@ -76,15 +79,25 @@ fn main() {
         points.len(),
         std::env::var("HLCF_PP_WEIGHTS").unwrap_or_else(|_| "random".into())
     );
-    let flex = bench("flex", &Device::flex(), &points, runs);
-    let wgpu = match Device::wgpu_options().init() {
-        Ok(d) => bench("wgpu", &d, &points, runs),
-        Err(e) => {
-            println!("wgpu : SKIPPED (no device: {e})");
-            None
+    let engines = std::env::var("HLCF_PP_BENCH_ENGINES").unwrap_or_else(|_| "host,flex,wgpu".into());
+    let mut host = None;
+    for e in engines.split(',') {
+        let t = match e.trim() {
+            "host" => bench("host", &Device::flex(), Engine::Host, &points, runs),
+            "flex" => bench("flex", &Device::flex(), Engine::Burn, &points, runs),
+            "wgpu" => match Device::wgpu_options().init() {
+                Ok(d) => bench("wgpu", &d, Engine::Burn, &points, runs),
+                Err(err) => {
+                    println!("wgpu : SKIPPED (no device: {err})");
+                    None
+                }
+            },
+            other => panic!("HLCF_PP_BENCH_ENGINES: unknown engine {other:?} (host, flex, wgpu)"),
+        };
+        match (e.trim(), t, host) {
+            ("host", Some(t), _) => host = Some(t),
+            (name, Some(t), Some(h)) => println!("ratio {name} / host: {:.2}", t / h),
+            _ => {}
         }
-    };
-    if let (Some(f), Some(w)) = (flex, wgpu) {
-        println!("ratio wgpu / flex: {:.2}", w / f);
     }
 }

@@ -1,6 +1,6 @@
 //! Numerical parity with mmdet3d 1.4.0 on the committed tiny fixture (tests/fixtures/pointpillars,
-//! made by tools/mmdet3d_reference): the same weights and points through the Burn model on flex
-//! (CPU) and on wgpu give
+//! made by tools/mmdet3d_reference): the same weights and points through the host engine (CPU),
+//! the Burn model on flex (CPU) and the Burn model on wgpu give
 //! - voxels, point counts and (z, y, x) coordinates: exactly equal;
 //! - pfn_out, canvas, backbone_out_i, neck_out, cls_score, bbox_pred, dir_cls_pred: relative error
 //!   max|a - b| / max|b| over each tensor <= 1e-4;
@@ -13,7 +13,7 @@
 mod common;
 use burn::tensor::Device;
 use common::*;
-use models::pointpillars::{to_vec, PointPillars, PointPillarsConfig, RawBox};
+use models::pointpillars::{to_vec, Engine, PointPillars, PointPillarsConfig, RawBox};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -129,9 +129,10 @@ fn check_features(f: &Fixture, m: &PointPillars, dev_name: &str) {
         assert!(abs <= 1e-4, "anchors differ by {abs}");
     }
 
-    // final boxes, from the Rust head outputs
+    // final boxes, from the intermediates' head outputs and from the user's call
     let dets = m.postprocess(&m.head_maps(it.head).unwrap());
     check_boxes(f, &dets, dev_name);
+    check_boxes(f, &m.detect_raw(&points).unwrap(), dev_name);
 }
 
 fn check_boxes(f: &Fixture, dets: &[RawBox], dev_name: &str) {
@@ -163,22 +164,35 @@ fn check_boxes(f: &Fixture, dets: &[RawBox], dev_name: &str) {
     println!("[{} {dev_name}] boxes: {k} reference, {} Rust; worst 3D IoU {worst_iou:.6}, worst |score diff| {worst_score:.2e}", f.name, dets.len());
 }
 
-fn run(f: &Fixture, dev: &Device, dev_name: &str) {
+fn run(f: &Fixture, dev: &Device, engine: Engine, dev_name: &str) {
     let m = PointPillars::load(f.cfg.clone(), &f.weights, dev).expect("load the converted weights");
+    let m = m.with_engine(engine).expect("engine");
     check_features(f, &m, dev_name);
+}
+
+#[test]
+fn tiny_parity_host() {
+    let Some(f) = tiny() else { return };
+    let m = PointPillars::load(f.cfg.clone(), &f.weights, &Device::flex()).unwrap();
+    assert_eq!(m.engine(), Engine::Host, "the CPU device runs the host engine by default");
+    run(&f, &Device::flex(), Engine::Host, "host");
 }
 
 #[test]
 fn tiny_parity_flex() {
     let Some(f) = tiny() else { return };
-    run(&f, &Device::flex(), "flex");
+    run(&f, &Device::flex(), Engine::Burn, "flex");
 }
 
 #[test]
 fn tiny_parity_wgpu() {
     let Some(f) = tiny() else { return };
     let Some(dev) = wgpu_device() else { return };
-    run(&f, &dev, "wgpu");
+    run(&f, &dev, Engine::Burn, "wgpu");
+    let m = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap();
+    assert_eq!(m.engine(), Engine::Burn);
+    let err = m.with_engine(Engine::Host).unwrap_err().to_string();
+    assert!(err.contains("CPU device"), "{err}");
 }
 
 /// The stock model on /work/pp_full (or $HLCF_PP_FULL): prints the same comparisons.
@@ -191,8 +205,71 @@ fn full_size_parity() {
         return;
     }
     let f = load_fixture("full", &dir, "full");
-    run(&f, &Device::flex(), "flex");
+    run(&f, &Device::flex(), Engine::Host, "host");
+    run(&f, &Device::flex(), Engine::Burn, "flex");
     if let Some(dev) = wgpu_device() {
-        run(&f, &dev, "wgpu");
+        run(&f, &dev, Engine::Burn, "wgpu");
+    }
+}
+
+/// Folding BatchNorm into the layers and the neck/head rewrites keep the function: the modules'
+/// own forward (mmdet3d's layer order, BatchNorm as such) against both engines, on the tiny
+/// fixture's weights (BatchNorm statistics calibrated on a real frame, so far from identity).
+#[test]
+fn engines_match_the_modules() {
+    let Some(f) = tiny() else { return };
+    let dev = Device::flex();
+    let points: Vec<[f32; 4]> = f.io["points"].to_f32().chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+    let m = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap();
+    let vox = m.voxelize(&points);
+    let c = &m.config;
+    let feats = models::pointpillars::voxel::pillar_features(&vox, c.voxel_size, c.point_cloud_range, c.legacy);
+    let [nx, ny, _] = c.grid_size();
+    let pillars = burn::tensor::Tensor::<3>::from_data(burn::tensor::TensorData::new(feats, [vox.len(), vox.max_points, 10]), &dev);
+    let flat: Vec<i32> = vox.coors.iter().map(|&[_, y, x]| y * nx as i32 + x).collect();
+    let flat = burn::tensor::Tensor::<1, burn::tensor::Int>::from_data(burn::tensor::TensorData::new(flat, [vox.len()]), &dev);
+    let want = m.net().forward_all(pillars, flat, nx, ny);
+    for engine in [Engine::Host, Engine::Burn] {
+        let m = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap().with_engine(engine).unwrap();
+        let got = m.forward_all(&vox);
+        let mut pairs = vec![
+            ("pfn_out".to_string(), to_vec(got.pfn_out).unwrap(), to_vec(want.pfn_out.clone()).unwrap()),
+            ("canvas".into(), to_vec(got.canvas).unwrap(), to_vec(want.canvas.clone()).unwrap()),
+            ("neck_out".into(), to_vec(got.neck_out).unwrap(), to_vec(want.neck_out.clone()).unwrap()),
+            ("cls_score".into(), to_vec(got.head.cls_score).unwrap(), to_vec(want.head.cls_score.clone()).unwrap()),
+            ("bbox_pred".into(), to_vec(got.head.bbox_pred).unwrap(), to_vec(want.head.bbox_pred.clone()).unwrap()),
+            ("dir_cls_pred".into(), to_vec(got.head.dir_cls_pred).unwrap(), to_vec(want.head.dir_cls_pred.clone()).unwrap()),
+        ];
+        for (i, (g, w)) in got.backbone_out.into_iter().zip(want.backbone_out.clone()).enumerate() {
+            pairs.push((format!("backbone_out_{i}"), to_vec(g).unwrap(), to_vec(w).unwrap()));
+        }
+        for (name, g, w) in pairs {
+            assert_eq!(g.len(), w.len(), "{engine:?} {name}: sizes");
+            let (rel, _) = rel_err(&g, &w);
+            assert!(rel <= 1e-5, "{engine:?} {name}: relative error {rel:.3e} to the modules' forward");
+        }
+    }
+}
+
+/// A PFN of two layers (mmdet3d's non-last PFNLayer concatenates each point's features with the
+/// pillar's max; the stock model has one layer): both engines agree on random weights.
+#[test]
+fn two_layer_pfn_engines_agree() {
+    let Some(f) = tiny() else { return };
+    let mut cfg = f.cfg.clone();
+    cfg.feat_channels = vec![32, cfg.feat_channels[0]];
+    let dev = Device::flex();
+    let points: Vec<[f32; 4]> = f.io["points"].to_f32().chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+    let host = PointPillars::new_random(cfg.clone(), &dev).unwrap();
+    let vox = host.voxelize(&points);
+    // the same random weights in the Burn engine
+    let burn = PointPillars::from_modules(cfg, host.net().clone(), &dev).unwrap().with_engine(Engine::Burn).unwrap();
+    let (a, b) = (host.forward_all(&vox), burn.forward_all(&vox));
+    for (name, x, y) in [
+        ("pfn_out", to_vec(a.pfn_out).unwrap(), to_vec(b.pfn_out).unwrap()),
+        ("cls_score", to_vec(a.head.cls_score).unwrap(), to_vec(b.head.cls_score).unwrap()),
+    ] {
+        let (rel, _) = rel_err(&x, &y);
+        assert!(rel <= 1e-5, "{name}: host vs Burn relative error {rel:.3e}");
     }
 }

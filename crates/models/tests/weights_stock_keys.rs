@@ -38,31 +38,31 @@ fn stock_keys_load_into_the_mirrored_paths() {
     let want = |k: &str| file[k].to_f32();
 
     // Linear: PyTorch [out, in] -> Burn [in, out]
-    let lin = vals(m.net.voxel_encoder.pfn_layers[0].linear.weight.val());
+    let lin = vals(m.net().voxel_encoder.pfn_layers[0].linear.weight.val());
     let w = want("voxel_encoder.pfn_layers.0.linear.weight"); // [64, 10]
     for o in 0..64 {
         for i in 0..10 {
             assert_eq!(lin[i * 64 + o], w[o * 10 + i]);
         }
     }
-    let norm = &m.net.voxel_encoder.pfn_layers[0].norm;
+    let norm = &m.net().voxel_encoder.pfn_layers[0].norm;
     assert_eq!(vals(norm.gamma.val()), want("voxel_encoder.pfn_layers.0.norm.weight"));
     assert_eq!(vals(norm.beta.val()), want("voxel_encoder.pfn_layers.0.norm.bias"));
     assert_eq!(vals(norm.running_mean.value()), want("voxel_encoder.pfn_layers.0.norm.running_mean"));
     assert_eq!(vals(norm.running_var.value()), want("voxel_encoder.pfn_layers.0.norm.running_var"));
 
     // Sequential indices, ReLUs included
-    let Layer::Conv(c) = &m.net.backbone.blocks[1][12] else { panic!("blocks.1.12 is not a conv") };
+    let Layer::Conv(c) = &m.net().backbone.blocks[1][12] else { panic!("blocks.1.12 is not a conv") };
     assert_eq!(vals(c.weight.val()), want("backbone.blocks.1.12.weight"));
-    let Layer::Norm(b) = &m.net.backbone.blocks[2][16] else { panic!("blocks.2.16 is not a BN") };
+    let Layer::Norm(b) = &m.net().backbone.blocks[2][16] else { panic!("blocks.2.16 is not a BN") };
     assert_eq!(vals(b.gamma.val()), want("backbone.blocks.2.16.weight"));
     assert_eq!(vals(b.running_var.value()), want("backbone.blocks.2.16.running_var"));
-    let Layer::Deconv(d) = &m.net.neck.deblocks[2][0] else { panic!("deblocks.2.0 is not a deconv") };
+    let Layer::Deconv(d) = &m.net().neck.deblocks[2][0] else { panic!("deblocks.2.0 is not a deconv") };
     assert_eq!(vals(d.weight.val()), want("neck.deblocks.2.0.weight")); // [in, out, k, k] as PyTorch
-    let Layer::Norm(b) = &m.net.neck.deblocks[0][1] else { panic!() };
+    let Layer::Norm(b) = &m.net().neck.deblocks[0][1] else { panic!() };
     assert_eq!(vals(b.beta.val()), want("neck.deblocks.0.1.bias"));
-    assert_eq!(vals(m.net.bbox_head.conv_dir_cls.bias.as_ref().unwrap().val()), want("bbox_head.conv_dir_cls.bias"));
-    assert_eq!(vals(m.net.bbox_head.conv_cls.weight.val()), want("bbox_head.conv_cls.weight"));
+    assert_eq!(vals(m.net().bbox_head.conv_dir_cls.bias.as_ref().unwrap().val()), want("bbox_head.conv_dir_cls.bias"));
+    assert_eq!(vals(m.net().bbox_head.conv_cls.weight.val()), want("bbox_head.conv_cls.weight"));
 }
 
 fn load_err(file: &BTreeMap<String, St>) -> String {

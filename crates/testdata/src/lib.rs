@@ -5,9 +5,16 @@
 
 use std::path::PathBuf;
 
-/// The workspace root.
+/// The manifest folder of the package under test: read when the test runs (cargo sets it), so a
+/// build cache shared between checkouts in different places never points at another checkout.
+pub fn package_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+}
+
+/// The workspace root: the nearest folder at or above the package with `Cargo.lock`.
 pub fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+    let dir = package_dir();
+    dir.ancestors().find(|d| d.join("Cargo.lock").is_file()).map(PathBuf::from).unwrap_or(dir)
 }
 
 /// The shipped sample: a KITTI root holding frame 000107 (stereo).

@@ -10,15 +10,21 @@
 //! ```
 //!
 //! Host: voxelization, the PFN's input decoration, anchors, decoding, NMS (all in f32 as
-//! mmdet3d). Device: PFN, scatter, backbone, neck, head.
+//! mmdet3d). The network (PFN, scatter, backbone, neck, head) runs on one of two engines
+//! ([`Engine`]): Burn tensors on the model's device, or, on the CPU, the host engine of
+//! [`host`] (the same folded weights, a few times faster than flex's convolutions).
 
 pub mod config;
+pub mod host;
+pub mod inference;
 pub mod network;
 pub mod postprocess;
 pub mod voxel;
 pub mod weights;
 
 pub use config::PointPillarsConfig;
+pub use host::HostNet;
+pub use inference::{Folded, InferenceNet};
 pub use network::{HeadOutput, Intermediates, PointPillarsNet};
 pub use postprocess::{HeadMaps, RawBox};
 pub use voxel::Voxels;
@@ -28,11 +34,26 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use geometry::Det3d;
 use std::path::Path;
 
+/// Which code runs the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Engine {
+    /// Burn tensors on the model's device (wgpu, or flex on the CPU).
+    Burn,
+    /// The host engine ([`host`]): CPU only, the default on `Device::flex()`.
+    Host,
+}
+
 /// A PointPillars detector on one device.
 #[derive(Debug)]
 pub struct PointPillars {
     pub config: PointPillarsConfig,
-    pub net: PointPillarsNet,
+    /// The modules with mmdet3d's parameter names (what is loaded).
+    net: PointPillarsNet,
+    /// What runs: built from `net` after loading (BatchNorm folded, see [`inference`]).
+    plan: InferenceNet,
+    /// The host engine, when the layout is one it runs.
+    host: Result<HostNet, String>,
+    engine: Engine,
     device: Device,
     anchors: Vec<[f32; 7]>,
 }
@@ -45,25 +66,70 @@ impl PointPillars {
             return Err(Error::Config(format!("in_channels must be 4 (x, y, z, r), not {}", config.in_channels)));
         }
         let net = PointPillarsNet::init(&config, device);
+        Self::from_net(config, net, device)
+    }
+
+    /// A detector from modules already holding their weights (e.g. trained or edited in Rust).
+    pub fn from_modules(config: PointPillarsConfig, net: PointPillarsNet, device: &Device) -> Result<Self, Error> {
+        config.validate()?;
+        Self::from_net(config, net, device)
+    }
+
+    fn from_net(config: PointPillarsConfig, net: PointPillarsNet, device: &Device) -> Result<Self, Error> {
         let [h, w] = config.head_size();
         let anchors = postprocess::anchors(&config, h, w);
-        Ok(PointPillars { config, net, device: device.clone(), anchors })
+        let folded = Folded::new(&net)?;
+        let plan = InferenceNet::new(&folded, device);
+        let host = HostNet::new(&folded);
+        let engine = if *device == Device::flex() && host.is_ok() { Engine::Host } else { Engine::Burn };
+        Ok(PointPillars { config, net, plan, host, engine, device: device.clone(), anchors })
+    }
+
+    /// Run the network on `engine` instead (the host engine needs the CPU device and a layout
+    /// it supports: 3x3 convs of stride 1 or 2, deconvolutions with kernel = stride).
+    pub fn with_engine(mut self, engine: Engine) -> Result<Self, Error> {
+        if engine == Engine::Host {
+            if self.device != Device::flex() {
+                return Err(Error::Config("the host engine runs on the CPU device (Device::flex()) only".into()));
+            }
+            if let Err(why) = &self.host {
+                return Err(Error::Config(format!("the host engine does not run this network: {why}")));
+            }
+        }
+        self.engine = engine;
+        Ok(self)
+    }
+
+    pub fn engine(&self) -> Engine {
+        self.engine
     }
 
     /// Load weights from a safetensors file with mmdet3d's state_dict names (as written by
     /// `weights_convert`). Every parameter must be present with its shape and every tensor in
     /// the file must be used (BatchNorm's `num_batches_tracked` aside), else an error names them.
     pub fn load(config: PointPillarsConfig, weights: &Path, device: &Device) -> Result<Self, Error> {
-        let mut m = Self::new_random(config, device)?;
-        weights::load_safetensors(&mut m.net, weights)?;
-        Ok(m)
+        config.validate()?;
+        let mut net = PointPillarsNet::init(&config, device);
+        weights::load_safetensors(&mut net, weights)?;
+        Self::from_net(config, net, device)
     }
 
     /// Load weights from safetensors bytes in memory (same checks as [`PointPillars::load`]).
     pub fn load_bytes(config: PointPillarsConfig, bytes: Vec<u8>, device: &Device) -> Result<Self, Error> {
-        let mut m = Self::new_random(config, device)?;
-        weights::load_safetensors_bytes(&mut m.net, bytes, "<memory>")?;
-        Ok(m)
+        config.validate()?;
+        let mut net = PointPillarsNet::init(&config, device);
+        weights::load_safetensors_bytes(&mut net, bytes, "<memory>")?;
+        Self::from_net(config, net, device)
+    }
+
+    /// The loaded modules (mmdet3d's parameter names).
+    pub fn net(&self) -> &PointPillarsNet {
+        &self.net
+    }
+
+    /// The network as it runs (folded, see [`inference`]).
+    pub fn plan(&self) -> &InferenceNet {
+        &self.plan
     }
 
     pub fn device(&self) -> &Device {
@@ -81,9 +147,15 @@ impl PointPillars {
         voxel::hard_voxelize(points, c.voxel_size, c.point_cloud_range, c.max_num_points, c.max_voxels)
     }
 
+    /// The PFN's decorated inputs [V, M, 10].
+    fn features(&self, vox: &Voxels) -> Vec<f32> {
+        let c = &self.config;
+        voxel::pillar_features(vox, c.voxel_size, c.point_cloud_range, c.legacy)
+    }
+
     fn inputs(&self, vox: &Voxels) -> (Tensor<3>, Tensor<1, Int>) {
         let c = &self.config;
-        let feats = voxel::pillar_features(vox, c.voxel_size, c.point_cloud_range, c.legacy);
+        let feats = self.features(vox);
         let v = vox.len();
         let pillars = Tensor::<3>::from_data(TensorData::new(feats, [v, vox.max_points, 10]), &self.device);
         let nx = c.grid_size()[0] as i32;
@@ -92,27 +164,50 @@ impl PointPillars {
         (pillars, flat)
     }
 
-    /// Every intermediate of the forward pass on these pillars (parity checks). Needs at least
-    /// one pillar.
+    /// Every intermediate of the forward pass on these pillars (parity checks), as tensors on
+    /// the model's device (host engine: on flex). Needs at least one pillar.
     pub fn forward_all(&self, vox: &Voxels) -> Intermediates {
         let [nx, ny, _] = self.config.grid_size();
-        let (pillars, flat) = self.inputs(vox);
-        self.net.forward_all(pillars, flat, nx, ny)
-    }
-
-    /// Head outputs for these pillars; an empty sweep gives the head's output on an empty canvas.
-    pub fn forward(&self, vox: &Voxels) -> HeadOutput {
-        let [nx, ny, _] = self.config.grid_size();
-        if vox.is_empty() {
-            let canvas = Tensor::<4>::zeros([1, self.config.pillar_channels(), ny, nx], &self.device);
-            let neck = self.net.neck.forward(self.net.backbone.forward(canvas));
-            return self.net.bbox_head.forward(neck);
+        if let (Engine::Host, Ok(host)) = (self.engine, &self.host) {
+            return host_intermediates(host.forward_all(vox, &self.features(vox), nx, ny), vox.len());
         }
         let (pillars, flat) = self.inputs(vox);
-        self.net.forward(pillars, flat, nx, ny)
+        let pfn_out = self.plan.pfn(pillars);
+        let canvas = scatter(pfn_out.clone(), flat, nx, ny);
+        let backbone_out = self.plan.backbone(canvas.clone());
+        let (chunks, h, w) = self.plan.neck_chunks(backbone_out.clone());
+        let neck_out = Tensor::cat(chunks.clone(), 0);
+        let c = neck_out.dims()[0];
+        let neck_out = neck_out.reshape([1, c, h, w]);
+        let head = head_output(self.plan.head(chunks, h, w));
+        Intermediates { pfn_out, canvas, backbone_out, neck_out, head }
     }
 
-    /// Read the head's outputs back to the host.
+    /// The head's output maps on the host for these pillars, by the model's engine; an empty
+    /// sweep gives the head's output on an empty canvas.
+    pub fn run(&self, vox: &Voxels) -> Result<HeadMaps, Error> {
+        let [nx, ny, _] = self.config.grid_size();
+        if let (Engine::Host, Ok(host)) = (self.engine, &self.host) {
+            return Ok(host.forward(vox, &self.features(vox), nx, ny));
+        }
+        let canvas = if vox.is_empty() {
+            Tensor::<4>::zeros([1, self.config.pillar_channels(), ny, nx], &self.device)
+        } else {
+            let (pillars, flat) = self.inputs(vox);
+            scatter(self.plan.pfn(pillars), flat, nx, ny)
+        };
+        let (chunks, h, w) = self.plan.neck_chunks(self.plan.backbone(canvas));
+        let head = self.plan.head(chunks, h, w);
+        Ok(HeadMaps {
+            cls_score: to_vec(head.cls_score)?,
+            bbox_pred: to_vec(head.bbox_pred)?,
+            dir_cls_pred: to_vec(head.dir_cls_pred)?,
+            h,
+            w,
+        })
+    }
+
+    /// Read head outputs (tensors) back to the host.
     pub fn head_maps(&self, head: HeadOutput) -> Result<HeadMaps, Error> {
         let [_, _, h, w] = head.cls_score.dims();
         Ok(HeadMaps {
@@ -132,8 +227,7 @@ impl PointPillars {
     /// mmdet3d's result for these points: boxes (f32), scores, labels, in its order.
     pub fn detect_raw(&self, points: &[[f32; 4]]) -> Result<Vec<RawBox>, Error> {
         let vox = self.voxelize(points);
-        let maps = self.head_maps(self.forward(&vox))?;
-        Ok(self.postprocess(&maps))
+        Ok(self.postprocess(&self.run(&vox)?))
     }
 
     /// Detections for one sweep. `points` are (x, y, z, r) in the LiDAR frame, already cropped
@@ -143,6 +237,49 @@ impl PointPillars {
     pub fn detect(&self, points: &[[f32; 4]]) -> Result<Vec<Det3d>, Error> {
         Ok(self.detect_raw(points)?.iter().filter_map(RawBox::to_det3d).collect())
     }
+}
+
+/// `middle_encoder` (PointPillarsScatter): pillar features [V, C] to the canvas [1, C, ny, nx]
+/// at flat index y * nx + x.
+pub fn scatter(pfn_out: Tensor<2>, flat_index: Tensor<1, Int>, nx: usize, ny: usize) -> Tensor<4> {
+    PointPillarsNet::scatter(pfn_out, flat_index, nx, ny)
+}
+
+/// The host engine's intermediates as flex tensors in the Burn engine's layouts.
+fn host_intermediates(h: host::HostIntermediates, v: usize) -> Intermediates {
+    let d = Device::flex();
+    let t4 = |data: Vec<f32>, shape: [usize; 4]| Tensor::<4>::from_data(TensorData::new(data, shape), &d);
+    let map = |p: &host::Padded| t4(p.to_chw(), [1, p.c, p.h, p.w]);
+    let c = if v == 0 { 0 } else { h.pfn_out.len() / v };
+    let [hn, wn] = h.neck_hw;
+    let cn = h.neck_out.len() / (hn * wn);
+    let mut neck = vec![0.0; h.neck_out.len()];
+    for (p, px) in h.neck_out.chunks_exact(cn).enumerate() {
+        for (ch, &x) in px.iter().enumerate() {
+            neck[ch * hn * wn + p] = x;
+        }
+    }
+    let m = &h.head;
+    let rows = |x: &Vec<f32>| x.len() / (m.h * m.w);
+    Intermediates {
+        pfn_out: Tensor::<2>::from_data(TensorData::new(h.pfn_out.clone(), [v, c]), &d),
+        canvas: map(&h.canvas),
+        backbone_out: h.backbone_out.iter().map(map).collect(),
+        neck_out: t4(neck, [1, cn, hn, wn]),
+        head: HeadOutput {
+            cls_score: t4(m.cls_score.clone(), [1, rows(&m.cls_score), m.h, m.w]),
+            bbox_pred: t4(m.bbox_pred.clone(), [1, rows(&m.bbox_pred), m.h, m.w]),
+            dir_cls_pred: t4(m.dir_cls_pred.clone(), [1, rows(&m.dir_cls_pred), m.h, m.w]),
+        },
+    }
+}
+
+fn head_output(f: inference::FlatHead) -> HeadOutput {
+    let shape = |t: Tensor<2>| {
+        let c = t.dims()[0];
+        t.reshape([1, c, f.h, f.w])
+    };
+    HeadOutput { cls_score: shape(f.cls_score), bbox_pred: shape(f.bbox_pred), dir_cls_pred: shape(f.dir_cls_pred) }
 }
 
 /// A float tensor's values on the host.

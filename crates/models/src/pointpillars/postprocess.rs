@@ -110,9 +110,12 @@ pub fn predict(cfg: &PointPillarsConfig, maps: &HeadMaps, anchors: &[[f32; 7]]) 
     let mut chosen: Vec<usize> = (0..n).collect();
     if cfg.nms_pre > 0 && n > cfg.nms_pre {
         let ms: Vec<f32> = (0..n).map(max_score).collect();
-        // topk: descending score, ties by index (torch leaves them unspecified)
-        chosen.sort_by(|&i, &j| ms[j].total_cmp(&ms[i]).then(i.cmp(&j)));
+        // topk: descending score, ties by index (torch leaves them unspecified). A total
+        // order, so selecting the first nms_pre and sorting them is the full sort's prefix.
+        let order = |i: &usize, j: &usize| ms[*j].total_cmp(&ms[*i]).then(i.cmp(j));
+        chosen.select_nth_unstable_by(cfg.nms_pre - 1, order);
         chosen.truncate(cfg.nms_pre);
+        chosen.sort_by(order);
     }
 
     struct Cand {

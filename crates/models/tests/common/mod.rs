@@ -85,7 +85,7 @@ pub fn safetensors_bytes(tensors: &BTreeMap<String, St>) -> Vec<u8> {
 }
 
 pub fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+    testdata::repo()
 }
 
 /// max |a - b| / max |b| over the tensor (the relative error of the whole map).
@@ -117,7 +117,7 @@ pub fn wgpu_device() -> Option<burn::tensor::Device> {
 
 /// The stock key list (name, shape) of mmdet3d's KITTI 3-class PointPillars.
 pub fn stock_keys() -> Vec<(String, Vec<usize>)> {
-    let text = std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/mmdet3d_pointpillars_kitti3class_keys.tsv")).unwrap();
+    let text = std::fs::read_to_string(testdata::package_dir().join("tests/data/mmdet3d_pointpillars_kitti3class_keys.tsv")).unwrap();
     text.lines()
         .filter(|l| !l.trim().is_empty())
         .map(|l| {
