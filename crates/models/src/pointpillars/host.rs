@@ -262,15 +262,16 @@ impl HostUp {
         Ok(HostUp { w, b: f.bias.clone(), cin, cout, s })
     }
 
-    /// Write relu(deconv(x)) into channels [off, off + cout) of the neck map [hn, wn, ctot].
-    fn forward(&self, x: &Padded, neck: &mut [f32], wn: usize, ctot: usize, off: usize) {
+    /// Write relu(deconv(x)) into channels [off, off + cout) of the neck map [hn, wn, ctot];
+    /// `tmp` is scratch space (any contents: the product overwrites it).
+    fn forward(&self, x: &Padded, neck: &mut [f32], wn: usize, ctot: usize, off: usize, tmp: &mut Vec<f32>) {
         assert_eq!(x.c, self.cin, "host engine: deconv input channels");
         let (s, cout, n, wp) = (self.s, self.cout, self.s * self.s * self.cout, x.wp());
         // every input pixel (and the border columns, ignored) times the weights, at once
         let m = x.h * wp;
-        let mut tmp = vec![0.0; m * n];
+        tmp.resize(m * n, 0.0);
         let l = View::rows(x.at(0, 0), self.cin);
-        matmul((m, n, self.cin), &mut tmp, View::rows(0, n), false, &x.data, l, &self.w, View::rows(0, n), Parallelism::Rayon(0));
+        matmul((m, n, self.cin), tmp, View::rows(0, n), false, &x.data, l, &self.w, View::rows(0, n), Parallelism::Rayon(0));
         // one input row -> s output rows
         neck.par_chunks_mut(s * wn * ctot).enumerate().for_each(|(y, dst)| {
             for xx in 0..x.w {
@@ -301,14 +302,16 @@ pub struct HostIntermediates {
     pub head: HeadMaps,
 }
 
-/// The two buffers above glibc's largest recycled size (32 MB), kept between frames: fresh
-/// pages cost about as much as a conv layer's arithmetic on this kind of machine.
+/// The largest buffers, kept between frames: fresh pages (or calloc's memset) of these cost
+/// about as much as a conv layer's arithmetic on this kind of machine.
 #[derive(Debug, Default)]
 struct Scratch {
     /// Zero everywhere between frames (the pillars written are cleared after use).
     canvas: Vec<f32>,
     /// Fully overwritten by every frame.
     neck: Vec<f32>,
+    /// The neck's products before the pixel shuffle (overwritten).
+    up: Vec<f32>,
 }
 
 /// The CPU engine's network.
@@ -430,7 +433,7 @@ impl HostNet {
         let mut off = 0;
         for (u, x) in self.ups.iter().zip(&backbone_out) {
             assert_eq!((x.h * u.s, x.w * u.s), (hn, wn), "host engine: neck chunks of different sizes");
-            u.forward(x, &mut neck, wn, ctot, off);
+            u.forward(x, &mut neck, wn, ctot, off, &mut scratch.up);
             off += u.cout;
         }
         let head = self.head(&neck, hn, wn, ctot);
