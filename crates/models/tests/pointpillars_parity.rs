@@ -132,7 +132,10 @@ fn check_features(f: &Fixture, m: &PointPillars, dev_name: &str) {
     // final boxes, from the intermediates' head outputs and from the user's call
     let dets = m.postprocess(&m.head_maps(it.head).unwrap());
     check_boxes(f, &dets, dev_name);
-    check_boxes(f, &m.detect_raw(&points).unwrap(), dev_name);
+    let first = m.detect_raw(&points).unwrap();
+    check_boxes(f, &first, dev_name);
+    // buffers kept between frames (host engine) change nothing
+    assert_eq!(m.detect_raw(&points).unwrap(), first, "a second frame on the same model differs");
 }
 
 fn check_boxes(f: &Fixture, dets: &[RawBox], dev_name: &str) {

@@ -168,14 +168,19 @@ impl HostConv {
         Ok(HostConv { w, b: f.bias.clone(), cin, cout, stride })
     }
 
-    fn forward(&self, x: &Padded) -> Padded {
+    /// The output dims (h, w) for an input map.
+    fn out_size(&self, x: &Padded) -> (usize, usize) {
+        if self.stride == 1 { (x.h, x.w) } else { ((x.h - 1) / 2 + 1, (x.w - 1) / 2 + 1) }
+    }
+
+    /// `out` must have this conv's output dims and a zero border (its interior is overwritten).
+    fn forward(&self, x: &Padded, mut out: Padded) -> Padded {
+        assert_eq!((out.h, out.w, out.c), { let (h, w) = self.out_size(x); (h, w, self.cout) }, "host engine: conv output dims");
         assert_eq!(x.c, self.cin, "host engine: conv input channels");
         let (cin, cout, wp) = (self.cin, self.cout, x.wp());
         let k = 3 * cin;
         let rhs = |dy: usize| View::rows(dy * k * cout, cout);
-        let mut out;
         if self.stride == 1 {
-            out = Padded::zeros(x.h, x.w, cout);
             // output pixel o = y * wp + x starts at the out map's pixel (0, 0); tasks of
             // TASK_ROWS pixels run their three products and then bias + ReLU while in cache
             let (m, w, start) = (x.h * wp, x.w, out.at(0, 0));
@@ -199,8 +204,7 @@ impl HostConv {
             // stride 2: the rows of one output row are 2 * C apart but output rows are 2 * wp
             // pixels apart, so no single view spans the map; each task copies the 3 x 3C runs
             // of its output pixels into a small im2col block (in cache) and runs one product.
-            let (ho, wo) = ((x.h - 1) / 2 + 1, (x.w - 1) / 2 + 1);
-            out = Padded::zeros(ho, wo, cout);
+            let (ho, wo) = (out.h, out.w);
             let row = out.wp() * cout;
             let rows_per_task = (2 * TASK_ROWS / wo).max(1);
             let kk = 3 * k;
@@ -312,6 +316,19 @@ struct Scratch {
     neck: Vec<f32>,
     /// The neck's products before the pixel shuffle (overwritten).
     up: Vec<f32>,
+    /// Backbone maps of earlier frames (zero borders, stale interiors), reused by dims.
+    maps: Vec<Padded>,
+}
+
+impl Scratch {
+    /// A map with a zero border (the engine's convs keep their borders zero, so a returned map
+    /// needs no clearing; its interior is overwritten by the conv that takes it).
+    fn map(&mut self, h: usize, w: usize, c: usize) -> Padded {
+        match self.maps.iter().position(|m| (m.h, m.w, m.c) == (h, w, c)) {
+            Some(i) => self.maps.swap_remove(i),
+            None => Padded::zeros(h, w, c),
+        }
+    }
 }
 
 /// The CPU engine's network.
@@ -410,12 +427,13 @@ impl HostNet {
         }
         let mut backbone_out: Vec<Padded> = Vec::new();
         for b in &self.blocks {
-            let mut x = match backbone_out.last() {
-                Some(prev) => b[0].forward(prev),
-                None => b[0].forward(&canvas),
-            };
+            let input = backbone_out.last().unwrap_or(&canvas);
+            let (h, w) = b[0].out_size(input);
+            let mut x = b[0].forward(input, scratch.map(h, w, b[0].cout));
             for conv in &b[1..] {
-                x = conv.forward(&x);
+                let (h, w) = conv.out_size(&x);
+                let y = conv.forward(&x, scratch.map(h, w, conv.cout));
+                scratch.maps.push(std::mem::replace(&mut x, y));
             }
             backbone_out.push(x);
         }
@@ -437,15 +455,18 @@ impl HostNet {
             off += u.cout;
         }
         let head = self.head(&neck, hn, wn, ctot);
-        if let Some(k) = keep {
-            *k = Some(HostIntermediates {
-                pfn_out,
-                canvas: kept_canvas.expect("canvas"),
-                backbone_out,
-                neck_out: neck.clone(),
-                neck_hw: [hn, wn],
-                head: head.clone(),
-            });
+        match keep {
+            Some(k) => {
+                *k = Some(HostIntermediates {
+                    pfn_out,
+                    canvas: kept_canvas.expect("canvas"),
+                    backbone_out,
+                    neck_out: neck.clone(),
+                    neck_hw: [hn, wn],
+                    head: head.clone(),
+                })
+            }
+            None => scratch.maps.extend(backbone_out),
         }
         scratch.neck = neck;
         head
@@ -535,7 +556,16 @@ mod tests {
                     }
                 }
             }
-            let out = hc.forward(&input);
+            let (oh, ow) = hc.out_size(&input);
+            let out = hc.forward(&input, Padded::zeros(oh, ow, cout));
+            // a reused map (stale interior, zero border) gives the same result
+            let mut stale = Padded::zeros(oh, ow, cout);
+            for y in 0..oh {
+                let at = stale.at(y, 0);
+                stale.data[at..at + ow * cout].fill(f32::NAN);
+            }
+            let again = hc.forward(&input, stale);
+            assert!(again.data.iter().zip(&out.data).all(|(a, b)| a.to_bits() == b.to_bits()), "reused map differs");
             let (want, ho, wo) = naive(&x, h, w, cin, &wt, &b, cout, stride);
             assert_eq!((out.h, out.w, out.c), (ho, wo, cout));
             let got = out.to_chw();
