@@ -1,28 +1,51 @@
 #!/usr/bin/env bash
-# One full-size PointPillars forward on frame 000107: mmdet3d 1.4.0 (the generator's saved
-# /work/pp_full/full.pth, 2 torch threads) and hlcf's engines (the same weights converted by
-# weights_convert), one after the other in this one command so both see the same machine.
-# Maintainer-only (needs the venv of README.md). Prints both reports and the ratios.
+# One full-size PointPillars frame (000107): mmdet3d 1.4.0 (the generator's saved
+# /work/pp_full/full.pth, 2 torch threads) against hlcf's host engine (the same weights converted
+# by weights_convert), in alternating rounds within this one command, so that both see the same
+# machine (this VM's speed drifts by tens of percent over minutes); then hlcf's Burn engines
+# (flex, wgpu) once. Prints every report, the ratio per round and the median ratio.
+# Maintainer-only (needs the venv of README.md).
+#   HLCF_PP_ROUNDS (default 3), HLCF_PP_BENCH_RUNS (default 5), HLCF_PP_FULL, HLCF_MM_PYTHON
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 FULL=${HLCF_PP_FULL:-/work/pp_full}
 PY=${HLCF_MM_PYTHON:-/work/venv-mm/bin/python}
 RUNS=${HLCF_PP_BENCH_RUNS:-5}
+ROUNDS=${HLCF_PP_ROUNDS:-3}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-/var/cache/hlcf/target}
 cargo run --release -q -p hlcf-weights-convert -- --model pointpillars-kitti-3class \
     "$FULL/full.pth" "$FULL/full.safetensors" >/dev/null
 cargo bench -q -p hlcf-models --bench pointpillars --no-run 2>/dev/null
-mm=$("$PY" tools/mmdet3d_reference/make_pointpillars_fixtures.py --time-only --runs "$RUNS" --full-out "$FULL" 2>/dev/null | tail -1)
-echo "mmdet3d: $mm"
-out=$(HLCF_PP_WEIGHTS="$FULL/full.safetensors" HLCF_PP_BENCH_RUNS="$RUNS" cargo bench -q -p hlcf-models --bench pointpillars 2>/dev/null)
-echo "$out"
-python3 - "$mm" "$out" <<'PY'
-import json, re, sys
-mm = json.loads(sys.argv[1])
-for line in sys.argv[2].splitlines():
+hlcf() {
+    HLCF_PP_WEIGHTS="$FULL/full.safetensors" HLCF_PP_BENCH_RUNS="$RUNS" HLCF_PP_BENCH_ENGINES="$1" \
+        cargo bench -q -p hlcf-models --bench pointpillars 2>/dev/null | grep -v '^PointPillars'
+}
+log=$(mktemp)
+for r in $(seq "$ROUNDS"); do
+    echo "mmdet3d $("$PY" tools/mmdet3d_reference/make_pointpillars_fixtures.py --time-only \
+        --runs "$RUNS" --full-out "$FULL" 2>/dev/null | tail -1)" | tee -a "$log"
+    hlcf host | tee -a "$log"
+done
+hlcf flex,wgpu | tee -a "$log"
+python3 - "$log" <<'PY'
+import json, re, statistics, sys
+mm, eng = [], {}
+for line in open(sys.argv[1]):
+    if line.startswith('mmdet3d '):
+        mm.append(json.loads(line[8:]))
     m = re.match(r'(\w+)\s*:\s+([\d.]+) ms/frame.*network\+readback ([\d.]+)', line)
     if m:
-        name, tot, net = m.group(1), float(m.group(2)), float(m.group(3))
-        print(f"{name:5} / mmdet3d: whole frame {tot / mm['total_ms']:.2f} ({tot:.0f} vs {mm['total_ms']:.0f} ms), "
-              f"network {net / mm['network_ms']:.2f} ({net:.0f} vs {mm['network_ms']:.0f} ms)")
+        eng.setdefault(m.group(1), []).append((float(m.group(2)), float(m.group(3))))
+host = eng.get('host', [])
+ratios = [h[0] / m['total_ms'] for h, m in zip(host, mm)]
+for i, (h, m) in enumerate(zip(host, mm)):
+    print(f"round {i + 1}: host {h[0]:.0f} ms vs mmdet3d {m['total_ms']:.0f} ms whole frame "
+          f"(network {h[1]:.0f} vs {m['network_ms']:.0f}): ratio {h[0] / m['total_ms']:.2f}")
+if ratios:
+    print(f"host / mmdet3d, median over {len(ratios)} rounds: {statistics.median(ratios):.2f}")
+mmed = statistics.median(m['total_ms'] for m in mm)
+for name in ('flex', 'wgpu'):
+    for t, n in eng.get(name, []):
+        print(f"{name} / mmdet3d (median of the rounds, {mmed:.0f} ms): {t / mmed:.2f} ({t:.0f} ms)")
 PY
+rm -f "$log"
