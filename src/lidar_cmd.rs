@@ -55,9 +55,9 @@ pub fn run(args: Args) -> Result<()> {
     let model = models::PointPillars::load_bytes(config, weights, &device)
         .with_context(|| format!("loading {}", args.weights.display()))?;
     eprintln!("PointPillars: {}", match model.engine() {
-        models::pointpillars::Engine::Host => "the CPU's host engine",
-        models::pointpillars::Engine::Burn if device == burn::tensor::Device::flex() => "Burn on the CPU (flex)",
-        models::pointpillars::Engine::Burn => "Burn on the GPU (wgpu)",
+        models::Engine::Host => "the CPU's host engine",
+        models::Engine::Burn if device == burn::tensor::Device::flex() => "Burn on the CPU (flex)",
+        models::Engine::Burn => "Burn on the GPU (wgpu)",
     });
 
     let pb = ProgressBar::new(ids.len() as u64);

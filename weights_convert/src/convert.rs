@@ -385,10 +385,14 @@ fn write_atomic(
         std::process::id()
     ));
     let result = (|| {
-        safetensors::serialize_to_file(views, Some(metadata), &tmp)
-            .map_err(|e| out_err(e.to_string()))?;
-        std::fs::File::open(&tmp)
-            .and_then(|f| f.sync_all())
+        // serialize in memory and create the file ourselves: safetensors' own writer goes
+        // through a private temporary file, which would leave the output readable by its
+        // owner only (0600) instead of following the umask like every other file we write
+        let bytes =
+            safetensors::serialize(views, Some(metadata)).map_err(|e| out_err(e.to_string()))?;
+        let mut f = std::fs::File::create(&tmp).map_err(|e| out_err(e.to_string()))?;
+        std::io::Write::write_all(&mut f, &bytes)
+            .and_then(|_| f.sync_all())
             .map_err(|e| out_err(e.to_string()))?;
         std::fs::rename(&tmp, output).map_err(|e| out_err(e.to_string()))
     })();

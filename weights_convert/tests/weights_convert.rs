@@ -396,6 +396,15 @@ fn round_trip_of_a_real_torch_zip_checkpoint() {
     let file_sha = hex(&Sha256::digest(std::fs::read(&src).unwrap()));
     assert_eq!(summary.sha256, file_sha);
     assert_eq!(summary.tensors, 106);
+    #[cfg(unix)]
+    {
+        // the output follows the umask like any new file (not a private temporary's 0600)
+        use std::os::unix::fs::PermissionsExt;
+        let plain = dir.path().join("plain");
+        std::fs::write(&plain, b"").unwrap();
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&out), mode(&plain), "permissions of the written safetensors");
+    }
     assert_eq!(summary.dropped.len(), 20);
 
     let exp = expected();

@@ -1,11 +1,12 @@
 //! hlcf's networks as Burn modules. Generic over the device: `Device::flex()` (CPU) or
-//! `Device::wgpu(..)` (lavapipe in CI).
+//! `Device::wgpu(..)` (lavapipe in CI). On the CPU, PointPillars runs by default on a host engine
+//! (`pointpillars::host`) with the same folded weights.
 //!
 //! - [`pointpillars`]: the LiDAR branch (mmdet3d PointPillars, KITTI 3 classes).
 
 pub mod pointpillars;
 
-pub use pointpillars::{PointPillars, PointPillarsConfig};
+pub use pointpillars::{Engine, PointPillars, PointPillarsConfig};
 
 use std::path::Path;
 

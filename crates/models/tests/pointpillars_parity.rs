@@ -276,3 +276,21 @@ fn two_layer_pfn_engines_agree() {
         assert!(rel <= 1e-5, "{name}: host vs Burn relative error {rel:.3e}");
     }
 }
+
+/// A sweep with no points in range (a blocked sensor, a cropped-away frame) runs on both engines
+/// without a panic, and they agree on what the head makes of the empty canvas.
+#[test]
+fn empty_sweep_runs_on_both_engines() {
+    let Some(f) = tiny() else { return };
+    let dev = Device::flex();
+    let host = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap();
+    let burn = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap().with_engine(Engine::Burn).unwrap();
+    let (a, b) = (host.detect_raw(&[]).unwrap(), burn.detect_raw(&[]).unwrap());
+    assert_eq!(a.len(), b.len(), "host {} boxes, Burn {} boxes on an empty sweep", a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.label, y.label);
+        assert!((x.score - y.score).abs() <= 1e-4, "{x:?} vs {y:?}");
+    }
+    // a point outside the range is dropped by the voxelizer: the same as no points
+    assert_eq!(host.detect_raw(&[[1e3, 0.0, 0.0, 0.5]]).unwrap().len(), a.len());
+}
