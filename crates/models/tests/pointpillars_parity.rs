@@ -294,3 +294,19 @@ fn empty_sweep_runs_on_both_engines() {
     // a point outside the range is dropped by the voxelizer: the same as no points
     assert_eq!(host.detect_raw(&[[1e3, 0.0, 0.0, 0.5]]).unwrap().len(), a.len());
 }
+
+/// Voxels built by hand must fit the model's grid: an error names the pillar, nothing panics.
+#[test]
+fn voxels_outside_the_grid_are_an_error() {
+    let Some(f) = tiny() else { return };
+    let m = PointPillars::load(f.cfg.clone(), &f.weights, &Device::flex()).unwrap();
+    let mut vox = m.voxelize(&[[1.0, 0.0, 0.0, 0.5], [2.0, 1.0, 0.0, 0.5]]);
+    assert_eq!(vox.len(), 2);
+    let [nx, _, _] = m.config.grid_size();
+    vox.coors[1][2] = nx as i32;
+    let err = m.run(&vox).unwrap_err().to_string();
+    assert!(err.contains("pillar 1") && err.contains("outside"), "{err}");
+    vox.coors[1][2] = 0;
+    vox.features.pop();
+    assert!(m.run(&vox).unwrap_err().to_string().contains("feature values"));
+}

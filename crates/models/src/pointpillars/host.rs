@@ -7,12 +7,12 @@
 //! up to 496 x 432) that runs at 45-150 GFLOP/s on two AVX-512 cores, where the same
 //! multiply-adds as plain products reach about 300.
 //!
-//! With the zero border a 3x3 conv needs no im2col: output pixel o = y * wp + x (wp = padded
-//! width) reads, for kernel row dy, the 3 * C consecutive values that start at input pixel
-//! o + dy * wp (stride 2: 2 * o within an output row). So the left operand of each of the
-//! three products is a view of the input itself with row stride C (rows overlap), and the
-//! result lands directly in the next map's interior. The two junk outputs of each row
-//! (x = w, w + 1) fall on the next map's border and are zeroed with the bias + ReLU pass.
+//! With the zero border a stride-1 3x3 conv needs no im2col: output pixel o = y * wp + x
+//! (wp = padded width) reads, for kernel row dy, the 3 * C consecutive values that start at
+//! input pixel o + dy * wp. So the left operand of each of the three products is a view of the
+//! input itself with row stride C (rows overlap), and the result lands directly in the next
+//! map's interior. The two junk outputs of each row (x = w, w + 1) fall on the next map's
+//! border and are zeroed with the bias + ReLU pass. (Stride 2 copies small im2col blocks.)
 
 use super::inference::{Folded, FoldedLayer};
 use super::postprocess::HeadMaps;
@@ -98,6 +98,8 @@ fn matmul(
     if m == 0 || n == 0 || k == 0 {
         return;
     }
+    // output rows must not overlap: the product writes them from several threads
+    assert!(d.cs == 1 && d.rs >= n, "host engine: overlapping output view");
     d.check(m, n, dst.len(), "output");
     l.check(m, k, lhs.len(), "left");
     r.check(k, n, rhs.len(), "right");
@@ -128,7 +130,7 @@ fn matmul(
     }
 }
 
-/// Output pixels per parallel task of a conv.
+/// Output pixels per parallel task of a stride-1 conv (stride 2: twice as many).
 const TASK_ROWS: usize = 1024;
 
 /// A folded 3x3 conv (padding 1, stride 1 or 2) with its weights as the right operand:
@@ -203,7 +205,8 @@ impl HostConv {
         } else {
             // stride 2: the rows of one output row are 2 * C apart but output rows are 2 * wp
             // pixels apart, so no single view spans the map; each task copies the 3 x 3C runs
-            // of its output pixels into a small im2col block (in cache) and runs one product.
+            // of its output pixels into an im2col block (2 * TASK_ROWS pixels x 9C) and runs
+            // one product.
             let (ho, wo) = (out.h, out.w);
             let row = out.wp() * cout;
             let rows_per_task = (2 * TASK_ROWS / wo).max(1);
@@ -293,7 +296,8 @@ impl HostUp {
     }
 }
 
-/// Every intermediate of one host forward, channels-first (parity checks).
+/// Every intermediate of one host forward (parity checks): maps with their zero border
+/// (`Padded::to_chw` gives channels-first), the neck channels-last.
 #[derive(Debug, Clone)]
 pub struct HostIntermediates {
     /// [V, C]
@@ -320,12 +324,15 @@ struct Scratch {
     maps: Vec<Padded>,
 }
 
+/// Backbone maps kept between frames (one frame leaves about six).
+const MAPS_KEPT: usize = 8;
+
 impl Scratch {
     /// A map with a zero border (the engine's convs keep their borders zero, so a returned map
     /// needs no clearing; its interior is overwritten by the conv that takes it).
     fn map(&mut self, h: usize, w: usize, c: usize) -> Padded {
         match self.maps.iter().position(|m| (m.h, m.w, m.c) == (h, w, c)) {
-            Some(i) => self.maps.swap_remove(i),
+            Some(i) => self.maps.remove(i),
             None => Padded::zeros(h, w, c),
         }
     }
@@ -347,6 +354,11 @@ pub struct HostNet {
 impl HostNet {
     /// The engine for this network, or why its layout is not one the engine runs.
     pub fn new(f: &Folded) -> Result<Self, String> {
+        for (i, pair) in f.pfn.windows(2).enumerate() {
+            if pair[1].cin != 2 * pair[0].cout {
+                return Err(format!("pfn layer {}: {} inputs, the layer before gives 2 x {}", i + 1, pair[1].cin, pair[0].cout));
+            }
+        }
         let pfn = f.pfn.iter().map(|l| (l.weight.clone(), l.bias.clone(), l.cin, l.cout)).collect();
         let blocks = f.blocks.iter().map(|b| b.iter().map(HostConv::new).collect::<Result<Vec<_>, _>>()).collect::<Result<_, _>>()?;
         let ups = f.ups.iter().map(HostUp::new).collect::<Result<_, _>>()?;
@@ -357,6 +369,7 @@ impl HostNet {
     /// multiply their points and take ReLU and the max while the products are in cache.
     fn pfn(&self, feats: &[f32], v: usize, m: usize) -> Vec<f32> {
         const PILLARS_PER_TASK: usize = 32;
+        assert_eq!(feats.len(), v * m * self.pfn[0].2, "host engine: PFN input size");
         let n = self.pfn.len();
         let mut x = std::borrow::Cow::Borrowed(feats);
         for (i, (w, b, cin, cout)) in self.pfn.iter().enumerate() {
@@ -415,8 +428,10 @@ impl HostNet {
         let v = vox.len();
         let c = self.pfn.last().map_or(0, |l| l.3);
         let pfn_out = if v == 0 { Vec::new() } else { self.pfn(feats, v, vox.max_points) };
-        // a panic while a buffer is out leaves an empty one behind, reallocated (zero) next time
-        let mut scratch = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
+        // taken out under a short lock: rayon may start another frame on this thread while it
+        // waits for its own tasks, and a call that finds the buffers out just allocates. A
+        // panic loses them (the next call allocates fresh, zeroed ones).
+        let mut scratch = std::mem::take(&mut *self.scratch.lock().unwrap_or_else(|e| e.into_inner()));
         let mut canvas = Padded { data: std::mem::take(&mut scratch.canvas), h: ny, w: nx, c };
         if canvas.data.len() != ((ny + 2) * (nx + 2) + 2) * c {
             canvas = Padded::zeros(ny, nx, c);
@@ -469,6 +484,9 @@ impl HostNet {
             None => scratch.maps.extend(backbone_out),
         }
         scratch.neck = neck;
+        let extra = scratch.maps.len().saturating_sub(MAPS_KEPT);
+        scratch.maps.drain(..extra); // the oldest: maps of other sizes go first
+        *self.scratch.lock().unwrap_or_else(|e| e.into_inner()) = scratch;
         head
     }
 

@@ -72,6 +72,10 @@ fn fold_conv(conv: &Conv2d, bn: &BatchNorm) -> Result<FoldedLayer<Conv2d>, Error
 }
 
 fn fold_deconv(deconv: &ConvTranspose2d, bn: &BatchNorm) -> Result<FoldedLayer<ConvTranspose2d>, Error> {
+    if deconv.groups != 1 {
+        // the weight's axis 1 would hold Co / groups channels: not mmdet3d's SECONDFPN
+        return Err(Error::Config(format!("neck: grouped deconvolution (groups {}) is not supported", deconv.groups)));
+    }
     let (scale, shift) = bn_affine(bn)?;
     let shape = deconv.weight.dims();
     let mut weight = host(deconv.weight.val())?;

@@ -147,6 +147,25 @@ impl PointPillars {
         voxel::hard_voxelize(points, c.voxel_size, c.point_cloud_range, c.max_num_points, c.max_voxels)
     }
 
+    /// Voxels built elsewhere than [`PointPillars::voxelize`] must fit this model's grid.
+    fn check_voxels(&self, vox: &Voxels) -> Result<(), Error> {
+        let [nx, ny, _] = self.config.grid_size();
+        let v = vox.len();
+        if vox.num_points.len() != v || vox.max_points != self.config.max_num_points || vox.features.len() != v * vox.max_points * 4 {
+            return Err(Error::Config(format!(
+                "voxels: {v} coordinates, {} counts, {} feature values, {} points per pillar (the model takes {})",
+                vox.num_points.len(),
+                vox.features.len(),
+                vox.max_points,
+                self.config.max_num_points
+            )));
+        }
+        if let Some((i, c)) = vox.coors.iter().enumerate().find(|(_, c)| c[1] < 0 || c[2] < 0 || c[1] as usize >= ny || c[2] as usize >= nx) {
+            return Err(Error::Config(format!("voxels: pillar {i} at (y, x) = ({}, {}) is outside the {ny} x {nx} grid", c[1], c[2])));
+        }
+        Ok(())
+    }
+
     /// The PFN's decorated inputs [V, M, 10].
     fn features(&self, vox: &Voxels) -> Vec<f32> {
         let c = &self.config;
@@ -167,6 +186,9 @@ impl PointPillars {
     /// Every intermediate of the forward pass on these pillars (parity checks), as tensors on
     /// the model's device (host engine: on flex). Needs at least one pillar.
     pub fn forward_all(&self, vox: &Voxels) -> Intermediates {
+        if let Err(e) = self.check_voxels(vox) {
+            panic!("{e}");
+        }
         let [nx, ny, _] = self.config.grid_size();
         if let (Engine::Host, Ok(host)) = (self.engine, &self.host) {
             return host_intermediates(host.forward_all(vox, &self.features(vox), nx, ny), vox.len());
@@ -186,6 +208,7 @@ impl PointPillars {
     /// The head's output maps on the host for these pillars, by the model's engine; an empty
     /// sweep gives the head's output on an empty canvas.
     pub fn run(&self, vox: &Voxels) -> Result<HeadMaps, Error> {
+        self.check_voxels(vox)?;
         let [nx, ny, _] = self.config.grid_size();
         if let (Engine::Host, Ok(host)) = (self.engine, &self.host) {
             return Ok(host.forward(vox, &self.features(vox), nx, ny));

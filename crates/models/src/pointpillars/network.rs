@@ -236,7 +236,8 @@ impl PointPillarsNet {
         canvas.swap_dims(0, 1).reshape([1, c, ny, nx])
     }
 
-    /// The forward pass from decorated pillars to the head outputs, keeping every stage.
+    /// The modules' own forward pass (BatchNorm as such), from decorated pillars to the head
+    /// outputs, keeping every stage: the reference the folded engines are tested against.
     pub fn forward_all(&self, pillars: Tensor<3>, flat_index: Tensor<1, Int>, nx: usize, ny: usize) -> Intermediates {
         let pfn_out = self.voxel_encoder.forward(pillars);
         let canvas = Self::scatter(pfn_out.clone(), flat_index, nx, ny);
@@ -244,13 +245,5 @@ impl PointPillarsNet {
         let neck_out = self.neck.forward(backbone_out.clone());
         let head = self.bbox_head.forward(neck_out.clone());
         Intermediates { pfn_out, canvas, backbone_out, neck_out, head }
-    }
-
-    /// The forward pass, head outputs only.
-    pub fn forward(&self, pillars: Tensor<3>, flat_index: Tensor<1, Int>, nx: usize, ny: usize) -> HeadOutput {
-        let pfn_out = self.voxel_encoder.forward(pillars);
-        let canvas = Self::scatter(pfn_out, flat_index, nx, ny);
-        let neck_out = self.neck.forward(self.backbone.forward(canvas));
-        self.bbox_head.forward(neck_out)
     }
 }
