@@ -62,13 +62,21 @@ pub struct FoldedLayer<M> {
     pub module: M,
 }
 
-fn fold_conv(conv: &Conv2d, bn: &BatchNorm) -> Result<FoldedLayer<Conv2d>, Error> {
+/// Fold `bn` into a 4-D weight whose output channels lie on `axis`, and its optional bias.
+fn fold<M>(module: M, weight: &Param<Tensor<4>>, bias: Option<&Param<Tensor<1>>>, axis: usize, bn: &BatchNorm) -> Result<FoldedLayer<M>, Error> {
     let (scale, shift) = bn_affine(bn)?;
-    let shape = conv.weight.dims();
-    let mut weight = host(conv.weight.val())?;
-    scale_out_channels(&mut weight, &shape, 0, &scale);
-    let bias = folded_bias(conv.bias.as_ref().map(|b| b.val()), &scale, &shift)?;
-    Ok(FoldedLayer { weight, shape, bias, module: conv.clone() })
+    let shape = weight.dims();
+    let mut w = host(weight.val())?;
+    scale_out_channels(&mut w, &shape, axis, &scale);
+    let bias = match bias {
+        Some(b) => host(b.val())?.iter().zip(&scale).zip(&shift).map(|((&b, &s), &t)| (b as f64 * s + t) as f32).collect(),
+        None => shift.iter().map(|&t| t as f32).collect(),
+    };
+    Ok(FoldedLayer { weight: w, shape, bias, module })
+}
+
+fn fold_conv(conv: &Conv2d, bn: &BatchNorm) -> Result<FoldedLayer<Conv2d>, Error> {
+    fold(conv.clone(), &conv.weight, conv.bias.as_ref(), 0, bn)
 }
 
 fn fold_deconv(deconv: &ConvTranspose2d, bn: &BatchNorm) -> Result<FoldedLayer<ConvTranspose2d>, Error> {
@@ -76,19 +84,7 @@ fn fold_deconv(deconv: &ConvTranspose2d, bn: &BatchNorm) -> Result<FoldedLayer<C
         // the weight's axis 1 would hold Co / groups channels: not mmdet3d's SECONDFPN
         return Err(Error::Config(format!("neck: grouped deconvolution (groups {}) is not supported", deconv.groups)));
     }
-    let (scale, shift) = bn_affine(bn)?;
-    let shape = deconv.weight.dims();
-    let mut weight = host(deconv.weight.val())?;
-    scale_out_channels(&mut weight, &shape, 1, &scale);
-    let bias = folded_bias(deconv.bias.as_ref().map(|b| b.val()), &scale, &shift)?;
-    Ok(FoldedLayer { weight, shape, bias, module: deconv.clone() })
-}
-
-fn folded_bias(bias: Option<Tensor<1>>, scale: &[f64], shift: &[f64]) -> Result<Vec<f32>, Error> {
-    Ok(match bias {
-        Some(b) => host(b)?.iter().zip(scale).zip(shift).map(|((&b, &s), &t)| (b as f64 * s + t) as f32).collect(),
-        None => shift.iter().map(|&t| t as f32).collect(),
-    })
+    fold(deconv.clone(), &deconv.weight, deconv.bias.as_ref(), 1, bn)
 }
 
 impl FoldedLayer<ConvTranspose2d> {
