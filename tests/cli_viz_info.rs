@@ -1,14 +1,9 @@
 //! End-to-end: `hlcf info` and `hlcf viz` on the frame shipped in data/sample.
 
-use std::path::PathBuf;
 use std::process::Command;
 
-fn repo() -> PathBuf {
-    testdata::repo()
-}
-
 fn hlcf(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_hlcf")).args(args).current_dir(repo()).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_hlcf")).args(args).current_dir(testdata::repo()).output().unwrap()
 }
 
 const GT: [u8; 3] = [40, 230, 70];
@@ -43,7 +38,7 @@ fn viz_draws_boxes_where_the_projection_says() {
     assert_eq!(img.width(), 1242);
     assert_eq!(img.height(), 375 + 28 + (70.0f64 * scale).round() as u32);
 
-    let root = kitti::KittiRoot::new(&repo().join("data/sample")).unwrap();
+    let root = kitti::KittiRoot::new(&testdata::sample_root()).unwrap();
     let calib = root.calib("000107").unwrap();
     let labels = root.labels("000107").unwrap().unwrap();
     let near_gt = |x: f64, y: f64| {
@@ -77,7 +72,7 @@ fn viz_draws_boxes_where_the_projection_says() {
     }
     assert!(checked > 40, "{checked} edge midpoints checked");
     // Far from every box (the sky, top left), the image is untouched.
-    let orig = image::open(repo().join("data/sample/training/image_2/000107.png")).unwrap().to_rgb8();
+    let orig = image::open(testdata::repo().join("data/sample/training/image_2/000107.png")).unwrap().to_rgb8();
     assert_eq!(img.get_pixel(20, 20), orig.get_pixel(20, 20));
 }
 

@@ -1,17 +1,13 @@
 //! `hlcf fuse --device`: the GPU and CPU kernels give identical fused files, and without a
 //! Vulkan driver `auto` falls back to the CPU with a one-line notice.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-
-fn repo() -> PathBuf {
-    testdata::repo()
-}
 
 /// LiDAR input: the GT of 000107 without cars 1 and 4; 2D input: every car, left = label box,
 /// right = the GT box projected into image_3.
 fn inputs(dir: &Path) {
-    let root = kitti::KittiRoot::new(&repo().join("data/sample")).unwrap();
+    let root = kitti::KittiRoot::new(&testdata::sample_root()).unwrap();
     let calib = root.calib("000107").unwrap();
     let size = root.left_size("000107").unwrap();
     let cars: Vec<kitti::Object> = root.labels("000107").unwrap().unwrap().into_iter().filter(|o| o.kind == "Car").collect();
@@ -30,7 +26,7 @@ fn inputs(dir: &Path) {
 
 fn fuse(dir: &Path, out: &str, device: &str, env: &[(&str, &str)]) -> std::process::Output {
     let mut c = Command::new(env!("CARGO_BIN_EXE_hlcf"));
-    c.current_dir(repo()).args(["fuse", "--data", "data/sample", "--device", device]);
+    c.current_dir(testdata::repo()).args(["fuse", "--data", "data/sample", "--device", device]);
     for (flag, sub) in [("--lidar", "lidar"), ("--rgb-left", "left"), ("--rgb-right", "right"), ("--out", out)] {
         c.arg(flag).arg(dir.join(sub));
     }

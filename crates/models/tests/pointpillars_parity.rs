@@ -28,7 +28,7 @@ pub struct Fixture {
 }
 
 fn tiny_dir() -> PathBuf {
-    repo().join("tests/fixtures/pointpillars")
+    testdata::repo().join("tests/fixtures/pointpillars")
 }
 
 /// The tiny fixture, or None (a loud failure in CI) when it is not there.
@@ -225,12 +225,8 @@ fn engines_match_the_modules() {
     let points: Vec<[f32; 4]> = f.io["points"].to_f32().chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
     let m = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap();
     let vox = m.voxelize(&points);
-    let c = &m.config;
-    let feats = models::pointpillars::voxel::pillar_features(&vox, c.voxel_size, c.point_cloud_range, c.legacy);
-    let [nx, ny, _] = c.grid_size();
-    let pillars = burn::tensor::Tensor::<3>::from_data(burn::tensor::TensorData::new(feats, [vox.len(), vox.max_points, 10]), &dev);
-    let flat: Vec<i32> = vox.coors.iter().map(|&[_, y, x]| y * nx as i32 + x).collect();
-    let flat = burn::tensor::Tensor::<1, burn::tensor::Int>::from_data(burn::tensor::TensorData::new(flat, [vox.len()]), &dev);
+    let [nx, ny, _] = m.config.grid_size();
+    let (pillars, flat) = m.pillar_inputs(&vox);
     let want = m.net().forward_all(pillars, flat, nx, ny);
     for engine in [Engine::Host, Engine::Burn] {
         let m = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap().with_engine(engine).unwrap();

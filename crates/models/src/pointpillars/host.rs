@@ -194,9 +194,7 @@ impl HostConv {
                 }
                 for (i, px) in dst.chunks_exact_mut(cout).enumerate() {
                     if (o0 + i) % wp < w {
-                        for (v, &b) in px.iter_mut().zip(&self.b) {
-                            *v = (*v + b).max(0.0);
-                        }
+                        bias_relu_in_place(px, &self.b);
                     } else {
                         px.fill(0.0); // x = w, w + 1: the border
                     }
@@ -214,7 +212,10 @@ impl HostConv {
             out.data[row..row * (ho + 1)].par_chunks_mut(row * rows_per_task).enumerate().for_each(|(t, dst)| {
                 let n = dst.len() / row;
                 let m = n * wo;
-                let mut col = vec![0.0; m * kk];
+                // per-thread blocks, reused: every value is written before it is read
+                let (mut col, mut res) = TASK_BLOCKS.take();
+                col.resize(m * kk, 0.0);
+                res.resize(m * cout, 0.0);
                 for r in 0..n {
                     let yo = t * rows_per_task + r;
                     for xo in 0..wo {
@@ -225,20 +226,36 @@ impl HostConv {
                         }
                     }
                 }
-                let mut res = vec![0.0; m * cout];
                 matmul((m, cout, kk), &mut res, View::rows(0, cout), false, &col, View::rows(0, kk), &self.w, View::rows(0, cout), Parallelism::None);
                 for r in 0..n {
                     for xo in 0..wo {
                         let d = &mut dst[r * row + (xo + 1) * cout..][..cout];
-                        let v = &res[(r * wo + xo) * cout..][..cout];
-                        for ((d, &v), &b) in d.iter_mut().zip(v).zip(&self.b) {
-                            *d = (v + b).max(0.0);
-                        }
+                        bias_relu(d, &res[(r * wo + xo) * cout..][..cout], &self.b);
                     }
                 }
+                TASK_BLOCKS.set((col, res));
             });
         }
         out
+    }
+}
+
+thread_local! {
+    /// The stride-2 conv's im2col block and product of one task, kept per thread.
+    static TASK_BLOCKS: std::cell::Cell<(Vec<f32>, Vec<f32>)> = const { std::cell::Cell::new((Vec::new(), Vec::new())) };
+}
+
+/// dst = relu(src + b), one pixel's channels.
+fn bias_relu(dst: &mut [f32], src: &[f32], b: &[f32]) {
+    for ((d, &v), &b) in dst.iter_mut().zip(src).zip(b) {
+        *d = (v + b).max(0.0);
+    }
+}
+
+/// v = relu(v + b), one pixel's channels.
+fn bias_relu_in_place(v: &mut [f32], b: &[f32]) {
+    for (v, &b) in v.iter_mut().zip(b) {
+        *v = (*v + b).max(0.0);
     }
 }
 
@@ -286,9 +303,7 @@ impl HostUp {
                     for j in 0..s {
                         let src = &tmp[(y * wp + xx) * n + (i * s + j) * cout..][..cout];
                         let at = (i * wn + xx * s + j) * ctot + off;
-                        for ((d, &v), &b) in dst[at..at + cout].iter_mut().zip(src).zip(&self.b) {
-                            *d = (v + b).max(0.0);
-                        }
+                        bias_relu(&mut dst[at..at + cout], src, &self.b);
                     }
                 }
             }

@@ -49,22 +49,23 @@ pub struct PointPillars {
     pub config: PointPillarsConfig,
     /// The modules with mmdet3d's parameter names (what is loaded).
     net: PointPillarsNet,
-    /// What runs: built from `net` after loading (BatchNorm folded, see [`inference`]).
-    plan: InferenceNet,
-    /// The host engine, when the layout is one it runs.
-    host: Result<HostNet, String>,
-    engine: Engine,
+    /// What runs: one engine, built from `net` (BatchNorm folded, see [`inference`]).
+    runner: Runner,
     device: Device,
     anchors: Vec<[f32; 7]>,
+}
+
+/// The engine that runs the network, with its copy of the folded weights.
+#[derive(Debug)]
+enum Runner {
+    Burn(InferenceNet),
+    Host(HostNet),
 }
 
 impl PointPillars {
     /// A network with random weights (benchmarks, tests of shapes).
     pub fn new_random(config: PointPillarsConfig, device: &Device) -> Result<Self, Error> {
         config.validate()?;
-        if config.in_channels != 4 {
-            return Err(Error::Config(format!("in_channels must be 4 (x, y, z, r), not {}", config.in_channels)));
-        }
         let net = PointPillarsNet::init(&config, device);
         Self::from_net(config, net, device)
     }
@@ -75,33 +76,49 @@ impl PointPillars {
         Self::from_net(config, net, device)
     }
 
+    /// Every constructor ends here: the host engine on the CPU device when it runs this layout,
+    /// else Burn on the device.
     fn from_net(config: PointPillarsConfig, net: PointPillarsNet, device: &Device) -> Result<Self, Error> {
+        if config.in_channels != 4 {
+            return Err(Error::Config(format!("in_channels must be 4 (x, y, z, r), not {}", config.in_channels)));
+        }
         let [h, w] = config.head_size();
         let anchors = postprocess::anchors(&config, h, w);
         let folded = Folded::new(&net)?;
-        let plan = InferenceNet::new(&folded, device);
-        let host = HostNet::new(&folded);
-        let engine = if *device == Device::flex() && host.is_ok() { Engine::Host } else { Engine::Burn };
-        Ok(PointPillars { config, net, plan, host, engine, device: device.clone(), anchors })
+        let host = (*device == Device::flex()).then(|| HostNet::new(&folded));
+        let runner = match host {
+            Some(Ok(h)) => Runner::Host(h),
+            _ => Runner::Burn(InferenceNet::new(&folded, device)),
+        };
+        Ok(PointPillars { config, net, runner, device: device.clone(), anchors })
     }
 
     /// Run the network on `engine` instead (the host engine needs the CPU device and a layout
     /// it supports: 3x3 convs of stride 1 or 2, deconvolutions with kernel = stride).
     pub fn with_engine(mut self, engine: Engine) -> Result<Self, Error> {
-        if engine == Engine::Host {
-            if self.device != Device::flex() {
-                return Err(Error::Config("the host engine runs on the CPU device (Device::flex()) only".into()));
-            }
-            if let Err(why) = &self.host {
-                return Err(Error::Config(format!("the host engine does not run this network: {why}")));
-            }
+        if engine == self.engine() {
+            return Ok(self);
         }
-        self.engine = engine;
+        let folded = Folded::new(&self.net)?;
+        self.runner = match engine {
+            Engine::Burn => Runner::Burn(InferenceNet::new(&folded, &self.device)),
+            Engine::Host => {
+                if self.device != Device::flex() {
+                    return Err(Error::Config("the host engine runs on the CPU device (Device::flex()) only".into()));
+                }
+                let host = HostNet::new(&folded)
+                    .map_err(|why| Error::Config(format!("the host engine does not run this network: {why}")))?;
+                Runner::Host(host)
+            }
+        };
         Ok(self)
     }
 
     pub fn engine(&self) -> Engine {
-        self.engine
+        match self.runner {
+            Runner::Burn(_) => Engine::Burn,
+            Runner::Host(_) => Engine::Host,
+        }
     }
 
     /// Load weights from a safetensors file with mmdet3d's state_dict names (as written by
@@ -125,11 +142,6 @@ impl PointPillars {
     /// The loaded modules (mmdet3d's parameter names).
     pub fn net(&self) -> &PointPillarsNet {
         &self.net
-    }
-
-    /// The network as it runs (folded, see [`inference`]).
-    pub fn plan(&self) -> &InferenceNet {
-        &self.plan
     }
 
     pub fn device(&self) -> &Device {
@@ -172,7 +184,9 @@ impl PointPillars {
         voxel::pillar_features(vox, c.voxel_size, c.point_cloud_range, c.legacy)
     }
 
-    fn inputs(&self, vox: &Voxels) -> (Tensor<3>, Tensor<1, Int>) {
+    /// The PFN's inputs as tensors on the device: decorated points [V, M, 10] and each pillar's
+    /// flat canvas index y * nx + x.
+    pub fn pillar_inputs(&self, vox: &Voxels) -> (Tensor<3>, Tensor<1, Int>) {
         let c = &self.config;
         let feats = self.features(vox);
         let v = vox.len();
@@ -190,18 +204,19 @@ impl PointPillars {
             panic!("{e}");
         }
         let [nx, ny, _] = self.config.grid_size();
-        if let (Engine::Host, Ok(host)) = (self.engine, &self.host) {
-            return host_intermediates(host.forward_all(vox, &self.features(vox), nx, ny), vox.len());
-        }
-        let (pillars, flat) = self.inputs(vox);
-        let pfn_out = self.plan.pfn(pillars);
-        let canvas = scatter(pfn_out.clone(), flat, nx, ny);
-        let backbone_out = self.plan.backbone(canvas.clone());
-        let (chunks, h, w) = self.plan.neck_chunks(backbone_out.clone());
+        let plan = match &self.runner {
+            Runner::Host(host) => return host_intermediates(host.forward_all(vox, &self.features(vox), nx, ny), vox.len()),
+            Runner::Burn(plan) => plan,
+        };
+        let (pillars, flat) = self.pillar_inputs(vox);
+        let pfn_out = plan.pfn(pillars);
+        let canvas = PointPillarsNet::scatter(pfn_out.clone(), flat, nx, ny);
+        let backbone_out = plan.backbone(canvas.clone());
+        let (chunks, h, w) = plan.neck_chunks(backbone_out.clone());
         let neck_out = Tensor::cat(chunks.clone(), 0);
         let c = neck_out.dims()[0];
         let neck_out = neck_out.reshape([1, c, h, w]);
-        let head = head_output(self.plan.head(chunks, h, w));
+        let head = head_output(plan.head(chunks, h, w));
         Intermediates { pfn_out, canvas, backbone_out, neck_out, head }
     }
 
@@ -210,24 +225,18 @@ impl PointPillars {
     pub fn run(&self, vox: &Voxels) -> Result<HeadMaps, Error> {
         self.check_voxels(vox)?;
         let [nx, ny, _] = self.config.grid_size();
-        if let (Engine::Host, Ok(host)) = (self.engine, &self.host) {
-            return Ok(host.forward(vox, &self.features(vox), nx, ny));
-        }
+        let plan = match &self.runner {
+            Runner::Host(host) => return Ok(host.forward(vox, &self.features(vox), nx, ny)),
+            Runner::Burn(plan) => plan,
+        };
         let canvas = if vox.is_empty() {
             Tensor::<4>::zeros([1, self.config.pillar_channels(), ny, nx], &self.device)
         } else {
-            let (pillars, flat) = self.inputs(vox);
-            scatter(self.plan.pfn(pillars), flat, nx, ny)
+            let (pillars, flat) = self.pillar_inputs(vox);
+            PointPillarsNet::scatter(plan.pfn(pillars), flat, nx, ny)
         };
-        let (chunks, h, w) = self.plan.neck_chunks(self.plan.backbone(canvas));
-        let head = self.plan.head(chunks, h, w);
-        Ok(HeadMaps {
-            cls_score: to_vec(head.cls_score)?,
-            bbox_pred: to_vec(head.bbox_pred)?,
-            dir_cls_pred: to_vec(head.dir_cls_pred)?,
-            h,
-            w,
-        })
+        let (chunks, h, w) = plan.neck_chunks(plan.backbone(canvas));
+        self.head_maps(head_output(plan.head(chunks, h, w)))
     }
 
     /// Read head outputs (tensors) back to the host.
@@ -260,12 +269,6 @@ impl PointPillars {
     pub fn detect(&self, points: &[[f32; 4]]) -> Result<Vec<Det3d>, Error> {
         Ok(self.detect_raw(points)?.iter().filter_map(RawBox::to_det3d).collect())
     }
-}
-
-/// `middle_encoder` (PointPillarsScatter): pillar features [V, C] to the canvas [1, C, ny, nx]
-/// at flat index y * nx + x.
-pub fn scatter(pfn_out: Tensor<2>, flat_index: Tensor<1, Int>, nx: usize, ny: usize) -> Tensor<4> {
-    PointPillarsNet::scatter(pfn_out, flat_index, nx, ny)
 }
 
 /// The host engine's intermediates as flex tensors in the Burn engine's layouts.

@@ -3,7 +3,7 @@
 #![allow(dead_code)]
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 #[derive(Debug, Clone)]
 pub struct St {
@@ -82,10 +82,6 @@ pub fn safetensors_bytes(tensors: &BTreeMap<String, St>) -> Vec<u8> {
     out.extend(h);
     out.extend(body);
     out
-}
-
-pub fn repo() -> PathBuf {
-    testdata::repo()
 }
 
 /// max |a - b| / max |b| over the tensor (the relative error of the whole map).
