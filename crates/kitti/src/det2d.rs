@@ -13,6 +13,11 @@ pub type Det2dFrame = BTreeMap<String, Vec<Det2d>>;
 
 pub fn read_det2d_lines(path: &Path) -> Result<Det2dFrame> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
+    parse_det2d_lines(&text, path)
+}
+
+/// Parse such a file's text; `path` names it in errors.
+pub fn parse_det2d_lines(text: &str, path: &Path) -> Result<Det2dFrame> {
     let mut out: Det2dFrame = BTreeMap::new();
     for (i, line) in text.lines().enumerate() {
         let ln = i + 1;
@@ -25,8 +30,10 @@ pub fn read_det2d_lines(path: &Path) -> Result<Det2dFrame> {
         }
         let id = Path::new(tok[0])
             .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
+            .map(|s| s.to_string_lossy())
             .filter(|s| !s.is_empty() && s.chars().all(|c| c.is_ascii_digit()))
+            .and_then(|s| s.parse::<u64>().ok())
+            .map(|n| format!("{n:06}"))
             .ok_or_else(|| Error::line(path, ln, format!("'{}' does not name a frame image", tok[0])))?;
         let class = match tok[1] {
             "1" => Class::Pedestrian,

@@ -80,8 +80,8 @@ pub fn parse_objects(text: &str, path: &Path, score: ScoreColumn) -> Result<Vec<
         }
         let num = |k: usize| parse_f64(tok[k], FIELDS[k], path, ln);
         let occluded = num(2)?;
-        if occluded.fract() != 0.0 {
-            return Err(Error::line(path, ln, format!("occluded: '{}' is not an integer", tok[2])));
+        if occluded.fract() != 0.0 || !(f64::from(i32::MIN)..=f64::from(i32::MAX)).contains(&occluded) {
+            return Err(Error::line(path, ln, format!("occluded: '{}' is not an integer (of 32 bits)", tok[2])));
         }
         out.push(Object {
             kind: tok[0].to_string(),

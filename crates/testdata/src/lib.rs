@@ -5,6 +5,8 @@
 
 use std::path::PathBuf;
 
+pub mod fuzz;
+
 /// The manifest folder of the package under test: read when the test runs (cargo sets it), so a
 /// build cache shared between checkouts in different places never points at another checkout.
 pub fn package_dir() -> PathBuf {

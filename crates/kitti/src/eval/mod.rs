@@ -291,6 +291,17 @@ pub fn evaluate_reference(frames: &[EvalFrame], opts: &EvalOptions) -> Vec<ApRow
 /// optional and ignored (every detection ranks equally, as with the devkit's commented-out
 /// `d.thresh = 1`).
 pub fn load_frames(gt_dir: &Path, pred_dir: &Path, split: Option<&Path>, no_score: bool) -> Result<Vec<EvalFrame>> {
+    load_frames_and_missing(gt_dir, pred_dir, split, no_score).map(|(frames, _)| frames)
+}
+
+/// [`load_frames`], and the ids of the frames that have no result file in `pred_dir` (sorted as
+/// the frames): an empty or mismatched prediction folder would otherwise just score AP 0.
+pub fn load_frames_and_missing(
+    gt_dir: &Path,
+    pred_dir: &Path,
+    split: Option<&Path>,
+    no_score: bool,
+) -> Result<(Vec<EvalFrame>, Vec<String>)> {
     if !gt_dir.is_dir() {
         return Err(Error::file(gt_dir, "ground-truth folder not found"));
     }
@@ -319,21 +330,31 @@ pub fn load_frames(gt_dir: &Path, pred_dir: &Path, split: Option<&Path>, no_scor
         None => crate::list_ids(gt_dir)?,
     };
     let score = if no_score { ScoreColumn::Optional } else { ScoreColumn::Required };
-    let loaded: Vec<Result<EvalFrame>> = ids
+    let loaded: Vec<Result<(EvalFrame, bool)>> = ids
         .par_iter()
         .map(|id| {
             let gt = read_objects(&gt_dir.join(format!("{id}.txt")), ScoreColumn::Label)?;
             let p = pred_dir.join(format!("{id}.txt"));
-            let mut det = if p.exists() { read_objects(&p, score)? } else { Vec::new() };
+            let present = p.exists();
+            let mut det = if present { read_objects(&p, score)? } else { Vec::new() };
             if no_score {
                 for d in &mut det {
                     d.score = Some(1.0);
                 }
             }
-            Ok(EvalFrame { id: id.clone(), gt, det })
+            Ok((EvalFrame { id: id.clone(), gt, det }, present))
         })
         .collect();
-    loaded.into_iter().collect()
+    let mut frames = Vec::with_capacity(loaded.len());
+    let mut missing = Vec::new();
+    for r in loaded {
+        let (f, present) = r?;
+        if !present {
+            missing.push(f.id.clone());
+        }
+        frames.push(f);
+    }
+    Ok((frames, missing))
 }
 
 // ---------------------------------------------------------------------------------------------

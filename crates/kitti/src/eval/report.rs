@@ -81,8 +81,11 @@ pub fn parse_expected_tsv(text: &str, path: &Path) -> Result<Vec<ExpectedRow>> {
             Metric::from_name(t[1]).ok_or_else(|| Error::line(path, ln, format!("unknown metric '{}'", t[1])))?;
         let difficulty = Difficulty::from_name(t[2])
             .ok_or_else(|| Error::line(path, ln, format!("unknown difficulty '{}'", t[2])))?;
-        let num =
-            |k: usize| t[k].parse::<f64>().map_err(|_| Error::line(path, ln, format!("'{}' is not a number", t[k])));
+        let num = |k: usize| match t[k].parse::<f64>() {
+            Ok(v) if v.is_finite() => Ok(v),
+            Ok(_) => Err(Error::line(path, ln, format!("'{}' is not finite", t[k]))),
+            Err(_) => Err(Error::line(path, ln, format!("'{}' is not a number", t[k]))),
+        };
         out.push(ExpectedRow { class, metric, difficulty, ap_r11: num(3)?, ap_r40: num(4)? });
     }
     Ok(out)
