@@ -1,5 +1,6 @@
 //! Checking a checkpoint against a contract, and writing safetensors.
 
+use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
@@ -115,10 +116,11 @@ fn similarity(a: &HashSet<&str>, b: &HashSet<&str>) -> f64 {
 /// Distinct two-segment key groups, in order ("backbone.layer1", "rpn_head.rpn_conv", ...).
 fn key_groups(names: &[String], n: usize) -> String {
     let mut groups: Vec<String> = Vec::new();
+    let mut seen: HashSet<String> = HashSet::new();
     for k in names {
         let g: Vec<&str> = k.split('.').take(2).collect();
         let g = g.join(".");
-        if !groups.contains(&g) {
+        if seen.insert(g.clone()) {
             groups.push(g);
         }
     }
@@ -130,8 +132,38 @@ fn key_groups(names: &[String], n: usize) -> String {
     s
 }
 
-/// Checks every key and shape of `ckpt` against `contract`; on success, the tensors to write
-/// under their output names, in contract order.
+/// Tensors holding NaN or infinite values, refused by [`check`]: such weights silently poison
+/// every output.
+#[derive(Clone, Debug, Default)]
+pub struct NonFinite {
+    pub source: PathBuf,
+    /// (output key, number of non-finite values, number of values, index of the first, that
+    /// value), in contract order.
+    pub tensors: Vec<(String, usize, usize, usize, f32)>,
+}
+
+impl std::fmt::Display for NonFinite {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}: {} tensor(s) hold NaN or infinite values (they would silently poison every \
+             output); refusing:",
+            self.source.display(),
+            self.tensors.len()
+        )?;
+        for (k, bad, n, first, v) in self.tensors.iter().take(20) {
+            write!(f, "\n  {k}: {bad} of {n} value(s), the first at element {first} ({v})")?;
+        }
+        if self.tensors.len() > 20 {
+            write!(f, "\n  ... and {} more", self.tensors.len() - 20)?;
+        }
+        Ok(())
+    }
+}
+
+/// Checks every key and shape of `ckpt` against `contract`, then that every floating-point
+/// tensor to write is finite; on success, the tensors to write under their output names, in
+/// contract order.
 pub fn check<'a>(ckpt: &'a Checkpoint, contract: &Contract) -> Result<Vec<MappedTensor<'a>>> {
     let names = normalised_names(ckpt);
     let by_name: HashMap<&str, &Tensor> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
@@ -157,18 +189,41 @@ pub fn check<'a>(ckpt: &'a Checkpoint, contract: &Contract) -> Result<Vec<Mapped
             }),
         }
     }
+    let contract_keys: HashSet<&str> = contract.entries.iter().map(|e| e.key.as_str()).collect();
     for (n, t) in &names {
-        if contract.get(n).is_none() {
+        if !contract_keys.contains(n.as_str()) {
             report.unexpected.push((n.clone(), t.shape.clone()));
         }
     }
     if report.missing.is_empty() && report.unexpected.is_empty() && report.misshaped.is_empty() {
+        let mut bad = NonFinite {
+            source: ckpt.path.clone(),
+            tensors: Vec::new(),
+        };
+        for m in &out {
+            let Some(v) = m.tensor.f32_data() else {
+                continue;
+            };
+            let mut count = 0;
+            let mut first = None;
+            for (i, x) in v.iter().enumerate() {
+                if !x.is_finite() {
+                    count += 1;
+                    first.get_or_insert((i, *x));
+                }
+            }
+            if let Some((i, x)) = first {
+                bad.tensors.push((m.name.clone(), count, v.len(), i, x));
+            }
+        }
+        if !bad.tensors.is_empty() {
+            return Err(Error::NonFinite(Box::new(bad)));
+        }
         return Ok(out);
     }
     // Which model do these keys belong to?
     let ck: HashSet<&str> = names.iter().map(|(n, _)| n.as_str()).collect();
-    let own: HashSet<&str> = contract.entries.iter().map(|e| e.key.as_str()).collect();
-    let own_sim = similarity(&ck, &own);
+    let own_sim = similarity(&ck, &contract_keys);
     let mut best: Option<(f64, Model)> = None;
     for m in Model::ALL {
         let c = m.contract();
@@ -202,11 +257,12 @@ pub fn check<'a>(ckpt: &'a Checkpoint, contract: &Contract) -> Result<Vec<Mapped
     Err(Error::Mismatch(Box::new(report)))
 }
 
-/// What [`convert`] did.
+/// What [`convert`] (or [`convert_to_bytes`]) did.
 #[derive(Clone, Debug)]
 pub struct Summary {
     pub source: PathBuf,
-    pub output: PathBuf,
+    /// The file written; `None` for [`convert_to_bytes`].
+    pub output: Option<PathBuf>,
     pub sha256: String,
     pub model: String,
     pub source_format: String,
@@ -248,7 +304,10 @@ impl std::fmt::Display for Summary {
         for n in &self.notes {
             writeln!(f, "note:         {n}")?;
         }
-        write!(f, "output:       {}", self.output.display())
+        match &self.output {
+            Some(o) => write!(f, "output:       {}", o.display()),
+            None => write!(f, "output:       (in memory)"),
+        }
     }
 }
 
@@ -269,6 +328,25 @@ pub fn convert_with(
     opts: &ReadOptions,
 ) -> Result<Summary> {
     let output = output.as_ref();
+    let (bytes, mut summary) = convert_to_bytes_with(input.as_ref(), contract, opts)?;
+    write_atomic(output, &bytes)?;
+    summary.output = Some(output.to_path_buf());
+    Ok(summary)
+}
+
+/// Reads and checks `input` (.pth) like [`convert`], and returns the safetensors file's bytes
+/// (the same bytes `convert` writes) instead of writing them: for callers that load the weights
+/// directly. Nothing is written anywhere; [`Summary::output`] is `None`.
+pub fn convert_to_bytes(input: &Path, contract: &Contract) -> Result<(Vec<u8>, Summary)> {
+    convert_to_bytes_with(input, contract, &ReadOptions::default())
+}
+
+/// [`convert_to_bytes`] with reading options.
+pub fn convert_to_bytes_with(
+    input: &Path,
+    contract: &Contract,
+    opts: &ReadOptions,
+) -> Result<(Vec<u8>, Summary)> {
     let ckpt = read_checkpoint_with(input, opts)?;
     let mapped = check(&ckpt, contract)?;
     let names = normalised_names(&ckpt);
@@ -278,22 +356,19 @@ pub fn convert_with(
         .map(|(n, _)| n.clone())
         .collect();
 
-    let mut buffers: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
     let mut dtypes: Vec<&str> = Vec::new();
     let mut values = 0u64;
     let mut parameters = 0u64;
-    for m in &mapped {
+    let buffers: Vec<(safetensors::Dtype, Cow<'_, [u8]>)> = mapped
+        .iter()
+        .map(|m| match &m.tensor.data {
+            TensorData::F32(v) => (safetensors::Dtype::F32, le_bytes_f32(v)),
+            TensorData::I64(v) => (safetensors::Dtype::I64, le_bytes_i64(v)),
+        })
+        .collect();
+    let mut views: Vec<(String, safetensors::tensor::TensorView<'_>)> = Vec::new();
+    for (m, (dt, bytes)) in mapped.iter().zip(&buffers) {
         let t = m.tensor;
-        let (dt, bytes) = match &t.data {
-            TensorData::F32(v) => (
-                safetensors::Dtype::F32,
-                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            ),
-            TensorData::I64(v) => (
-                safetensors::Dtype::I64,
-                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            ),
-        };
         if !dtypes.contains(&t.dtype.torch_name()) {
             dtypes.push(t.dtype.torch_name());
         }
@@ -301,7 +376,13 @@ pub fn convert_with(
         if !is_buffer(&m.name) {
             parameters += t.numel() as u64;
         }
-        buffers.push((m.name.clone(), dt, t.shape.clone(), bytes));
+        let view = safetensors::tensor::TensorView::new(*dt, t.shape.clone(), bytes).map_err(|e| {
+            Error::Format {
+                path: ckpt.path.clone(),
+                msg: format!("tensor `{}`: cannot be written as safetensors: {e}", m.name),
+            }
+        })?;
+        views.push((m.name.clone(), view));
     }
     let widened = dtypes
         .iter()
@@ -334,22 +415,15 @@ pub fn convert_with(
         "key_mapping".into(),
         "identity; dropped: *.num_batches_tracked".into(),
     );
-
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = buffers
-        .iter()
-        .map(|(n, dt, shape, bytes)| {
-            safetensors::tensor::TensorView::new(*dt, shape.clone(), bytes)
-                .map(|v| (n.clone(), v))
-                .map_err(|e| Error::Output {
-                    path: output.to_path_buf(),
-                    msg: e.to_string(),
-                })
-        })
-        .collect::<Result<_>>()?;
-    write_atomic(output, views, metadata.clone())?;
-    Ok(Summary {
+    let bytes = safetensors::serialize(views, Some(metadata.clone())).map_err(|e| {
+        Error::Format {
+            path: ckpt.path.clone(),
+            msg: format!("cannot serialise as safetensors: {e}"),
+        }
+    })?;
+    let summary = Summary {
         source: ckpt.path.clone(),
-        output: output.to_path_buf(),
+        output: None,
         sha256: ckpt.sha256.clone(),
         model: contract.description.clone(),
         source_format: ckpt.format.to_string(),
@@ -359,15 +433,32 @@ pub fn convert_with(
         dropped: dropped_keys,
         notes: ckpt.notes.clone(),
         metadata,
-    })
+    };
+    Ok((bytes, summary))
 }
 
-/// Writes to a temporary file beside `output`, syncs, then renames over it.
-fn write_atomic(
-    output: &Path,
-    views: Vec<(String, safetensors::tensor::TensorView<'_>)>,
-    metadata: HashMap<String, String>,
-) -> Result<()> {
+/// The values' little-endian bytes: borrowed on little-endian hosts (no copy of the weights).
+fn le_bytes_f32(v: &[f32]) -> Cow<'_, [u8]> {
+    if cfg!(target_endian = "little") {
+        Cow::Borrowed(bytemuck::cast_slice(v))
+    } else {
+        Cow::Owned(v.iter().flat_map(|x| x.to_le_bytes()).collect())
+    }
+}
+
+fn le_bytes_i64(v: &[i64]) -> Cow<'_, [u8]> {
+    if cfg!(target_endian = "little") {
+        Cow::Borrowed(bytemuck::cast_slice(v))
+    } else {
+        Cow::Owned(v.iter().flat_map(|x| x.to_le_bytes()).collect())
+    }
+}
+
+/// Writes `bytes` to a temporary file beside `output`, syncs, then renames it over `output`.
+/// The temporary is created exclusively (`O_EXCL`, so never through a planted symlink, never
+/// truncating anything) under a random name; it is removed on failure. Its mode is 0666 before
+/// the umask, like any new file (not the private 0600 of temporaries, nor safetensors' writer).
+fn write_atomic(output: &Path, bytes: &[u8]) -> Result<()> {
     let out_err = |msg: String| Error::Output {
         path: output.to_path_buf(),
         msg,
@@ -379,25 +470,21 @@ fn write_atomic(
     let name = output
         .file_name()
         .ok_or_else(|| out_err("no file name".into()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let result = (|| {
-        // serialize in memory and create the file ourselves: safetensors' own writer goes
-        // through a private temporary file, which would leave the output readable by its
-        // owner only (0600) instead of following the umask like every other file we write
-        let bytes =
-            safetensors::serialize(views, Some(metadata)).map_err(|e| out_err(e.to_string()))?;
-        let mut f = std::fs::File::create(&tmp).map_err(|e| out_err(e.to_string()))?;
-        std::io::Write::write_all(&mut f, &bytes)
-            .and_then(|_| f.sync_all())
-            .map_err(|e| out_err(e.to_string()))?;
-        std::fs::rename(&tmp, output).map_err(|e| out_err(e.to_string()))
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    let prefix = format!(".{}.", name.to_string_lossy());
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(&prefix).suffix(".tmp");
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        builder.permissions(std::fs::Permissions::from_mode(0o666));
     }
-    result
+    let mut tmp = builder
+        .tempfile_in(&dir)
+        .map_err(|e| out_err(format!("cannot create a temporary file in {}: {e}", dir.display())))?;
+    std::io::Write::write_all(&mut tmp, bytes)
+        .and_then(|_| tmp.as_file().sync_all())
+        .map_err(|e| out_err(e.to_string()))?;
+    tmp.persist(output)
+        .map_err(|e| out_err(e.error.to_string()))?;
+    Ok(())
 }

@@ -8,7 +8,25 @@
 //! - [`Contract`] is the list of expected keys and shapes (built-in for the two models, or a TSV
 //!   file); [`check`] compares a checkpoint with it and lists *all* missing, unexpected and
 //!   mis-shaped keys, and names the model the checkpoint looks like when it is the wrong one.
-//! - [`convert`] writes the checked tensors as safetensors (atomically) with provenance metadata.
+//! - [`convert`] writes the checked tensors as safetensors (atomically, through a temporary file
+//!   created exclusively under a random name beside the output) with provenance metadata;
+//!   [`convert_to_bytes`] makes the same safetensors bytes in memory, with the same checks, for
+//!   callers that load the weights directly (`hlcf lidar` on a `.pth`): no file is written.
+//! - Non-finite (NaN / inf) weights are refused by [`check`], naming each tensor: they would
+//!   silently poison every output.
+//!
+//! # Hostile files
+//! Checkpoints come from the internet. Reading runs under explicit budgets ([`ReadLimits`], with
+//! the pickle decoder's [`pickle::Limits`]): nesting depth 256, 10M opcodes, 100k containers,
+//! 500k stored values and 32 MiB of decoded strings per pickle; one zip entry at most 2 GiB
+//! inflated and never more than its header declares; all materialised bytes (inflated entries and
+//! tensor values) at most 10x the file's size or 64 MiB, whichever is larger. Over a budget is
+//! [`Error::Budget`] (or [`pickle::PickleError::Budget`]), naming it. No decoded structure is
+//! walked recursively (formatting, dropping, comparing keys), dicts are hashed, and zips whose
+//! entries overlap or repeat a name are refused. `tests/hostile.rs` runs the converter binary on
+//! crafted files (a self-containing list, a million nested tuples, zip bombs, broadcast views, ...)
+//! and checks each ends in an error within 2 s of CPU and 256 MB; `tests/fuzz.rs` mutates valid
+//! files (`HLCF_FUZZ_CASES` for a long campaign).
 //!
 //! Names and layouts stay PyTorch's (our Burn module paths mirror mmdet3d's state_dict keys; the
 //! models crate loads with burn-store's `PyTorchToBurnAdapter`); the only renaming is [`KEY_RULES`].
@@ -19,11 +37,14 @@ pub mod pickle;
 mod reader;
 
 pub use contract::{Contract, ContractEntry, Model};
-pub use convert::{check, convert, convert_with, MappedTensor, MismatchReport, Summary, KEY_RULES};
+pub use convert::{
+    check, convert, convert_to_bytes, convert_to_bytes_with, convert_with, MappedTensor,
+    MismatchReport, NonFinite, Summary, KEY_RULES,
+};
 pub use pickle::TorchDtype;
 pub use reader::{
-    read_checkpoint, read_checkpoint_with, Checkpoint, MetaValue, ReadOptions, SourceFormat,
-    Tensor, TensorData,
+    read_checkpoint, read_checkpoint_bytes, read_checkpoint_with, Checkpoint, MetaValue,
+    ReadLimits, ReadOptions, SourceFormat, Tensor, TensorData,
 };
 
 use std::path::PathBuf;
@@ -74,8 +95,17 @@ pub enum Error {
         line: usize,
         msg: String,
     },
+    /// Over one of the [`ReadLimits`]; `budget` names it and its value.
+    #[error("{}: {what}: over the {budget}; refusing the file", path.display())]
+    Budget {
+        path: PathBuf,
+        what: String,
+        budget: String,
+    },
     #[error("{0}")]
     Mismatch(Box<MismatchReport>),
+    #[error("{0}")]
+    NonFinite(Box<NonFinite>),
     #[error("{}: cannot write output: {msg}", path.display())]
     Output { path: PathBuf, msg: String },
 }

@@ -50,6 +50,7 @@ fn main() -> ExitCode {
             &args.output,
             &ReadOptions {
                 extra_inert_globals: args.allow_inert.clone(),
+                ..Default::default()
             },
         )
     });

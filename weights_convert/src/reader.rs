@@ -13,6 +13,11 @@
 //! the protocol version 1001, `sys_info` (`little_endian`, type sizes), the object (persistent ids
 //! `('storage', type, root_key, location, numel, view_metadata)`), the sorted list of storage keys
 //! -- then, for each key in that order, an 8-byte little-endian element count and the raw data.
+//!
+//! Both readers work under [`ReadLimits`]: the pickle decoder's budgets, the inflated size of
+//! each zip entry (never more than its header declares; no buffer is sized from a header), and
+//! the total bytes materialised (inflated entries plus tensor values), a multiple of the file's
+//! size. A zip whose entries overlap or repeat a name is refused.
 
 use std::collections::HashMap;
 use std::io::Read;
@@ -21,8 +26,36 @@ use std::rc::Rc;
 
 use sha2::{Digest, Sha256};
 
-use crate::pickle::{self, dict_get, StorageRef, TensorRef, TorchDtype, Value};
+use crate::pickle::{self, describe, StorageRef, TensorRef, TorchDtype, Value};
 use crate::{Error, Result};
+
+/// Budgets of one read; over one is an error naming it (see [`Error::Budget`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ReadLimits {
+    /// The pickle decoder's budgets (each pickle of the file is decoded under them).
+    pub pickle: pickle::Limits,
+    /// Inflated size of any one zip entry (default 2 GiB; the largest tensor of the models
+    /// converted is 51 MB).
+    pub max_entry_bytes: u64,
+    /// Total bytes materialised (zip entries inflated, then tensor values as f32 / i64) may be
+    /// this many times the file's size (default 10: a stored file's entries take 1x, its tensors
+    /// up to 8x when uint8 / bool are widened to int64)...
+    pub materialise_factor: u64,
+    /// ... or this many bytes, whichever is larger (default 64 MiB), so that small files may
+    /// still broadcast a value (stride 0) to a modest tensor.
+    pub materialise_floor: u64,
+}
+
+impl Default for ReadLimits {
+    fn default() -> Self {
+        ReadLimits {
+            pickle: pickle::Limits::default(),
+            max_entry_bytes: 2 << 30,
+            materialise_factor: 10,
+            materialise_floor: 64 << 20,
+        }
+    }
+}
 
 /// Options for [`read_checkpoint_with`].
 #[derive(Clone, Debug, Default)]
@@ -30,6 +63,7 @@ pub struct ReadOptions {
     /// More globals (`module.name`) to accept as inert meta placeholders (never called, never
     /// tensors), for checkpoints whose `meta` holds classes not in [`pickle::INERT_GLOBALS`].
     pub extra_inert_globals: Vec<String>,
+    pub limits: ReadLimits,
 }
 
 /// How the source file was stored.
@@ -153,20 +187,26 @@ pub fn read_checkpoint(path: impl AsRef<Path>) -> Result<Checkpoint> {
 
 /// Reads a checkpoint.
 pub fn read_checkpoint_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<Checkpoint> {
-    let path = path.as_ref().to_path_buf();
-    let bytes = std::fs::read(&path).map_err(|source| Error::Io {
-        path: path.clone(),
+    let path = path.as_ref();
+    let bytes = std::fs::read(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
         source,
     })?;
-    let sha256 = hex(&Sha256::digest(&bytes));
+    read_checkpoint_bytes(path, &bytes, opts)
+}
+
+/// Reads a checkpoint held in memory; `path` names it in messages and in [`Checkpoint::path`].
+pub fn read_checkpoint_bytes(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<Checkpoint> {
+    let sha256 = hex(&Sha256::digest(bytes));
     let fmt_err = |msg: String| Error::Format {
-        path: path.clone(),
+        path: path.to_path_buf(),
         msg,
     };
+    let mut spend = Spend::new(path, bytes.len(), &opts.limits);
     if bytes.starts_with(b"PK\x03\x04") || bytes.starts_with(b"PK\x05\x06") {
-        read_zip(&path, &bytes, sha256, opts)
+        read_zip(path, bytes, sha256, opts, &mut spend)
     } else if bytes.first() == Some(&0x80) {
-        read_legacy(&path, &bytes, sha256, opts)
+        read_legacy(path, bytes, sha256, opts, &mut spend)
     } else if bytes.is_empty() {
         Err(fmt_err("empty file, not a PyTorch checkpoint".into()))
     } else {
@@ -181,70 +221,198 @@ fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
-fn read_zip(path: &Path, bytes: &[u8], sha256: String, opts: &ReadOptions) -> Result<Checkpoint> {
-    let zip_err = |e: zip::result::ZipError| Error::Zip {
+/// The materialised-bytes budget of one read.
+struct Spend {
+    path: PathBuf,
+    used: u64,
+    limit: u64,
+    why: String,
+}
+
+impl Spend {
+    fn new(path: &Path, file_len: usize, l: &ReadLimits) -> Self {
+        let limit = (file_len as u64)
+            .saturating_mul(l.materialise_factor)
+            .max(l.materialise_floor);
+        Spend {
+            path: path.to_path_buf(),
+            used: 0,
+            limit,
+            why: format!(
+                "materialised-bytes budget of {limit} bytes ({}x the file's {file_len} bytes, at \
+                 least {})",
+                l.materialise_factor, l.materialise_floor
+            ),
+        }
+    }
+    fn remaining(&self) -> u64 {
+        self.limit - self.used
+    }
+    fn over(&self, what: String) -> Error {
+        Error::Budget {
+            path: self.path.clone(),
+            what,
+            budget: format!("{} ({} already used)", self.why, self.used),
+        }
+    }
+    fn charge(&mut self, n: u64, what: impl FnOnce() -> String) -> Result<()> {
+        if n > self.remaining() {
+            return Err(self.over(what()));
+        }
+        self.used += n;
+        Ok(())
+    }
+}
+
+/// One zip entry's place in the file.
+struct ZipEntry {
+    name: String,
+    /// Local header start .. end of its compressed data.
+    span: (u64, u64),
+}
+
+fn read_zip(
+    path: &Path,
+    bytes: &[u8],
+    sha256: String,
+    opts: &ReadOptions,
+    spend: &mut Spend,
+) -> Result<Checkpoint> {
+    let zip_err = |msg: String| Error::Zip {
         path: path.to_path_buf(),
-        msg: e.to_string(),
+        msg,
     };
-    let mut archive = zip::ZipArchive::new(std::io::Cursor::new(bytes)).map_err(zip_err)?;
-    let names: Vec<String> = archive.file_names().map(str::to_string).collect();
-    let pkls: Vec<&String> = names
+    let fmt_err = |msg: String| Error::Format {
+        path: path.to_path_buf(),
+        msg,
+    };
+    let mut archive =
+        zip::ZipArchive::new(std::io::Cursor::new(bytes)).map_err(|e| zip_err(e.to_string()))?;
+    // The entry table: every name once, every entry inside the file, no two overlapping (one
+    // stretch of data read under many names is how zip bombs multiply; torch never does it).
+    let mut entries: Vec<ZipEntry> = Vec::with_capacity(archive.len());
+    let mut by_name: HashMap<String, usize> = HashMap::with_capacity(archive.len());
+    for i in 0..archive.len() {
+        let f = archive
+            .by_index_raw(i)
+            .map_err(|e| zip_err(format!("entry #{i}: {e}")))?;
+        let name = f.name().to_string();
+        let span = (
+            f.header_start(),
+            f.data_start().saturating_add(f.compressed_size()),
+        );
+        if span.1 > bytes.len() as u64 {
+            return Err(zip_err(format!(
+                "entry `{name}` runs past the end of the file (its data ends at byte {}, the file \
+                 has {})",
+                span.1,
+                bytes.len()
+            )));
+        }
+        if by_name.insert(name.clone(), i).is_some() {
+            return Err(fmt_err(format!(
+                "zip entry `{name}` appears twice: not a torch.save archive"
+            )));
+        }
+        entries.push(ZipEntry { name, span });
+    }
+    let mut order: Vec<usize> = (0..entries.len()).collect();
+    order.sort_by_key(|&i| entries[i].span);
+    for w in order.windows(2) {
+        let (a, b) = (&entries[w[0]], &entries[w[1]]);
+        if b.span.0 < a.span.1 {
+            return Err(fmt_err(format!(
+                "zip entries `{}` (bytes {}..{}) and `{}` (bytes {}..{}) overlap: not a \
+                 torch.save archive",
+                a.name, a.span.0, a.span.1, b.name, b.span.0, b.span.1
+            )));
+        }
+    }
+
+    let pkls: Vec<&String> = entries
         .iter()
+        .map(|e| &e.name)
         .filter(|n| n.ends_with("/data.pkl") && n.matches('/').count() == 1)
         .collect();
+    let names: Vec<&String> = entries.iter().map(|e| &e.name).collect();
     let pkl_name = match pkls.as_slice() {
         [one] => (*one).clone(),
         [] => {
-            return Err(Error::Format {
-                path: path.to_path_buf(),
-                msg: format!(
-                    "zip archive without `<folder>/data.pkl`: not a torch.save file (entries: {})",
-                    preview(&names, 8)
-                ),
-            })
+            return Err(fmt_err(format!(
+                "zip archive without `<folder>/data.pkl`: not a torch.save file (entries: {})",
+                preview(&names, 8)
+            )))
         }
         many => {
-            return Err(Error::Format {
-                path: path.to_path_buf(),
-                msg: format!("zip archive with several pickles: {}", preview(many, 8)),
-            })
+            return Err(fmt_err(format!(
+                "zip archive with several pickles: {}",
+                preview(many, 8)
+            )))
         }
     };
     let prefix = pkl_name.trim_end_matches("/data.pkl").to_string();
-    let read_entry = |archive: &mut zip::ZipArchive<std::io::Cursor<&[u8]>>,
-                      name: &str|
-     -> Result<Option<Vec<u8>>> {
-        let mut f = match archive.by_name(name) {
-            Ok(f) => f,
-            Err(zip::result::ZipError::FileNotFound) => return Ok(None),
-            Err(e) => return Err(zip_err(e)),
+    let limits = &opts.limits;
+    // An entry's bytes: at most what its header declares, the entry budget and what is left of
+    // the materialised budget; buffers grow as data arrives, never sized from a header.
+    let mut read_entry = |name: &str, spend: &mut Spend| -> Result<Option<Vec<u8>>> {
+        let Some(&i) = by_name.get(name) else {
+            return Ok(None);
         };
-        let mut buf = Vec::with_capacity(f.size().min(1 << 32) as usize);
-        f.read_to_end(&mut buf).map_err(|e| Error::Zip {
-            path: path.to_path_buf(),
-            msg: format!("entry `{name}`: {e}"),
-        })?;
-        Ok(Some(buf))
-    };
-    if let Some(order) = read_entry(&mut archive, &format!("{prefix}/byteorder"))? {
-        let order = String::from_utf8_lossy(&order).trim().to_string();
-        if order != "little" {
-            return Err(Error::Format {
+        let mut f = archive
+            .by_index(i)
+            .map_err(|e| zip_err(format!("entry `{name}`: {e}")))?;
+        let declared = f.size();
+        if declared > limits.max_entry_bytes {
+            return Err(Error::Budget {
                 path: path.to_path_buf(),
-                msg: format!("`{prefix}/byteorder` says {order:?}: only little-endian checkpoints are supported"),
+                what: format!("zip entry `{name}` declares {declared} bytes"),
+                budget: format!(
+                    "zip-entry budget of {} bytes (inflated size of one entry)",
+                    limits.max_entry_bytes
+                ),
             });
         }
+        spend.charge(declared, || {
+            format!("zip entry `{name}` declares {declared} bytes")
+        })?;
+        let mut buf = Vec::new();
+        (&mut f)
+            .take(declared + 1)
+            .read_to_end(&mut buf)
+            .map_err(|e| zip_err(format!("entry `{name}`: {e}")))?;
+        if buf.len() as u64 != declared {
+            return Err(zip_err(format!(
+                "entry `{name}` inflates to {} {} bytes, its header declares {declared}",
+                if buf.len() as u64 > declared { "more than" } else { "only" },
+                buf.len().min(declared as usize)
+            )));
+        }
+        Ok(Some(buf))
+    };
+    if let Some(order) = read_entry(&format!("{prefix}/byteorder"), spend)? {
+        let order = String::from_utf8_lossy(&order).trim().to_string();
+        if order != "little" {
+            let cut: String = order.chars().take(40).collect();
+            return Err(fmt_err(format!(
+                "`{prefix}/byteorder` says {cut:?}: only little-endian checkpoints are supported"
+            )));
+        }
     }
-    let version = read_entry(&mut archive, &format!("{prefix}/version"))?
-        .map(|v| String::from_utf8_lossy(&v).trim().to_string());
-    let pkl = read_entry(&mut archive, &pkl_name)?.expect("listed entry");
-    let decoded =
-        pickle::decode(&pkl, 0, &opts.extra_inert_globals).map_err(|err| Error::Pickle {
+    let version = read_entry(&format!("{prefix}/version"), spend)?.map(|v| {
+        let v = String::from_utf8_lossy(&v);
+        v.trim().chars().take(40).collect::<String>()
+    });
+    let pkl = read_entry(&pkl_name, spend)?
+        .ok_or_else(|| zip_err(format!("entry `{pkl_name}` vanished")))?;
+    let decoded = pickle::decode_with(&pkl, 0, &opts.extra_inert_globals, &limits.pickle)
+        .map_err(|err| Error::Pickle {
             path: path.to_path_buf(),
             entry: pkl_name.clone(),
             err,
         })?;
+    drop(pkl);
     let (sd, wrapped, top_level_keys, meta) = split_top(path, &decoded.value)?;
+    drop(decoded);
 
     let mut cache: HashMap<String, Rc<Vec<u8>>> = HashMap::new();
     let mut notes = Notes::default();
@@ -254,7 +422,7 @@ fn read_zip(path: &Path, bytes: &[u8], sha256: String, opts: &ReadOptions) -> Re
         let data = match cache.get(&t.storage.key) {
             Some(d) => d.clone(),
             None => {
-                let d = read_entry(&mut archive, &entry)?.ok_or_else(|| Error::MissingStorage {
+                let d = read_entry(&entry, spend)?.ok_or_else(|| Error::MissingStorage {
                     path: path.to_path_buf(),
                     entry: entry.clone(),
                     key: key.clone(),
@@ -264,7 +432,7 @@ fn read_zip(path: &Path, bytes: &[u8], sha256: String, opts: &ReadOptions) -> Re
                 d
             }
         };
-        tensors.push(materialise(path, &entry, &key, &t, &data, 0, &mut notes)?);
+        tensors.push(materialise(path, &entry, &key, &t, &data, 0, &mut notes, spend)?);
     }
     Ok(Checkpoint {
         path: path.to_path_buf(),
@@ -285,13 +453,20 @@ fn read_legacy(
     bytes: &[u8],
     sha256: String,
     opts: &ReadOptions,
+    spend: &mut Spend,
 ) -> Result<Checkpoint> {
     let fmt = |msg: String| Error::Format {
         path: path.to_path_buf(),
         msg,
     };
     let pk = |what: &str, start: usize| {
-        pickle::decode(bytes, start, &opts.extra_inert_globals).map_err(|err| Error::Pickle {
+        pickle::decode_with(
+            bytes,
+            start,
+            &opts.extra_inert_globals,
+            &opts.limits.pickle,
+        )
+        .map_err(|err| Error::Pickle {
             path: path.to_path_buf(),
             entry: format!("legacy {what} pickle"),
             err,
@@ -311,13 +486,13 @@ fn read_legacy(
     let proto = pk("protocol-version", magic.end)?;
     if !matches!(proto.value, Value::Int(1001)) {
         return Err(fmt(format!(
-            "legacy protocol version {:?}, expected 1001",
-            proto.value
+            "legacy protocol version {}, expected 1001",
+            describe(&proto.value)
         )));
     }
     let sys = pk("sys_info", proto.end)?;
     if let Value::Dict(d) = &sys.value {
-        if let Some(Value::Bool(false)) = dict_get(&d.borrow(), "little_endian") {
+        if let Some(Value::Bool(false)) = d.borrow().get_str("little_endian") {
             return Err(fmt(
                 "the checkpoint was saved big-endian: only little-endian is supported".into(),
             ));
@@ -351,12 +526,14 @@ fn read_legacy(
         let dtype = *dtypes
             .get(k)
             .ok_or_else(|| fmt(format!("storage `{k}` is listed but no tensor uses it")))?;
-        if bytes.len() - pos < 8 {
+        let Some(count) = bytes.get(pos..pos + 8) else {
             return Err(fmt(format!(
                 "truncated file: the record of storage `{k}` is missing"
             )));
-        }
-        let n = u64::from_le_bytes(bytes[pos..pos + 8].try_into().unwrap());
+        };
+        let mut n8 = [0u8; 8];
+        n8.copy_from_slice(count);
+        let n = u64::from_le_bytes(n8);
         pos += 8;
         let len = n
             .checked_mul(dtype.size() as u64)
@@ -372,6 +549,7 @@ fn read_legacy(
         pos += len as usize;
     }
     let (sd, wrapped, top_level_keys, meta) = split_top(path, &main.value)?;
+    drop((magic, proto, sys, main, keys));
     let mut notes = Notes::default();
     let mut tensors = Vec::with_capacity(sd.len());
     for (key, t) in sd {
@@ -392,6 +570,7 @@ fn read_legacy(
             data,
             t.storage.view_offset,
             &mut notes,
+            spend,
         )?);
     }
     Ok(Checkpoint {
@@ -411,22 +590,23 @@ fn collect_storages(v: &Value, f: &mut dyn FnMut(&StorageRef)) {
     let mut seen = std::collections::HashSet::new();
     let mut todo = vec![v.clone()];
     while let Some(v) = todo.pop() {
+        if let Some(id) = v.container_id() {
+            if !seen.insert(id) {
+                continue;
+            }
+        }
         match &v {
             Value::Storage(s) => f(s),
             Value::Tensor(t) => f(&t.storage),
-            Value::List(l) | Value::Set(l) if seen.insert(Rc::as_ptr(l) as *const () as usize) => {
-                todo.extend(l.borrow().iter().cloned());
-            }
-            Value::Tuple(t) if seen.insert(Rc::as_ptr(t) as *const () as usize) => {
-                todo.extend(t.iter().cloned());
-            }
-            Value::Dict(d) if seen.insert(Rc::as_ptr(d) as *const () as usize) => {
+            Value::List(l) | Value::Set(l) => todo.extend(l.borrow().iter().cloned()),
+            Value::Tuple(t) => todo.extend(t.iter().cloned()),
+            Value::Dict(d) => {
                 for (k, v) in d.borrow().iter() {
                     todo.push(k.clone());
                     todo.push(v.clone());
                 }
             }
-            Value::Opaque(o) if seen.insert(Rc::as_ptr(o) as *const () as usize) => {
+            Value::Opaque(o) => {
                 todo.extend(o.args.iter().cloned());
                 if let Some(s) = o.state.borrow().as_ref() {
                     todo.push(s.clone());
@@ -444,6 +624,11 @@ type Top = (
     Option<MetaValue>,
 );
 
+/// A dict key for messages and [`Checkpoint::top_level_keys`].
+fn key_name(k: &Value) -> String {
+    k.as_str().map(str::to_string).unwrap_or_else(|| describe(k))
+}
+
 /// Finds the state_dict: `obj["state_dict"]` of a wrapping dict, or `obj` itself.
 fn split_top(path: &Path, top: &Value) -> Result<Top> {
     let fmt = |msg: String| Error::Format {
@@ -457,33 +642,29 @@ fn split_top(path: &Path, top: &Value) -> Result<Top> {
         )));
     };
     let items = items.borrow();
-    let top_keys: Vec<String> = items
-        .iter()
-        .map(|(k, _)| {
-            k.as_str()
-                .map(str::to_string)
-                .unwrap_or_else(|| format!("{k:?}"))
-        })
-        .collect();
-    let (sd_value, wrapped) = match dict_get(&items, "state_dict") {
-        Some(sd) => (sd, true),
+    let (sd_value, wrapped) = match items.get_str("state_dict") {
+        Some(sd) => (sd.clone(), true),
         None => {
             let all_tensors =
                 !items.is_empty() && items.iter().all(|(_, v)| matches!(v, Value::Tensor(_)));
             if !all_tensors {
+                let first: Vec<String> = items.iter().take(11).map(|(k, _)| key_name(k)).collect();
                 return Err(fmt(format!(
                     "no `state_dict` in the checkpoint, and its top level is not a state_dict \
                      (top-level keys: {})",
-                    preview(&top_keys, 10)
+                    preview(&first, 10)
                 )));
             }
             (top.clone(), false)
         }
     };
-    let meta = if wrapped {
-        dict_get(&items, "meta").map(|m| to_meta(&m))
+    let (top_keys, meta) = if wrapped {
+        (
+            items.iter().map(|(k, _)| key_name(k)).collect(),
+            items.get_str("meta").map(to_meta),
+        )
     } else {
-        None
+        (Vec::new(), None)
     };
     let Value::Dict(sd) = &sd_value else {
         return Err(fmt(format!(
@@ -494,7 +675,10 @@ fn split_top(path: &Path, top: &Value) -> Result<Top> {
     let mut out = Vec::new();
     for (k, v) in sd.borrow().iter() {
         let Value::Str(name) = k else {
-            return Err(fmt(format!("state_dict key {k:?} is not a string")));
+            return Err(fmt(format!(
+                "state_dict key {} is not a string",
+                describe(k)
+            )));
         };
         match v {
             Value::Tensor(t) => out.push((name.to_string(), t.clone())),
@@ -506,43 +690,48 @@ fn split_top(path: &Path, top: &Value) -> Result<Top> {
             }
         }
     }
-    Ok((
-        out,
-        wrapped,
-        if wrapped { top_keys } else { Vec::new() },
-        meta,
-    ))
+    Ok((out, wrapped, top_keys, meta))
 }
 
-/// Plain-data view of a meta value; bounded (depth 32, 200k nodes) so that hostile nesting or
-/// sharing cannot blow up.
+/// Plain-data view of a meta value; bounded (depth 32, 200k nodes, 16 MiB of strings) so that
+/// hostile nesting or sharing cannot blow up: what is over a bound becomes an opaque marker.
 fn to_meta(v: &Value) -> MetaValue {
-    fn go(v: &Value, depth: usize, budget: &mut usize) -> MetaValue {
-        if depth > 32 || *budget == 0 {
+    struct Left {
+        nodes: usize,
+        bytes: usize,
+    }
+    fn go(v: &Value, depth: usize, left: &mut Left) -> MetaValue {
+        if depth > 32 || left.nodes == 0 {
             return MetaValue::Opaque("<nested too deep>".into());
         }
-        *budget -= 1;
+        left.nodes -= 1;
+        let mut copy = |n: usize| {
+            let ok = n <= left.bytes;
+            if ok {
+                left.bytes -= n;
+            }
+            ok
+        };
         match v {
             Value::None => MetaValue::None,
             Value::Bool(b) => MetaValue::Bool(*b),
             Value::Int(i) => MetaValue::Int(*i),
             Value::BigInt(_) => MetaValue::Opaque("big integer".into()),
             Value::Float(f) => MetaValue::Float(*f),
-            Value::Str(s) => MetaValue::Str(s.to_string()),
-            Value::Bytes(b) => MetaValue::Bytes(b.to_vec()),
+            Value::Str(s) if copy(s.len()) => MetaValue::Str(s.to_string()),
+            Value::Bytes(b) if copy(b.len()) => MetaValue::Bytes(b.to_vec()),
+            Value::Str(_) | Value::Bytes(_) => MetaValue::Opaque("<too large>".into()),
             Value::List(l) | Value::Set(l) => MetaValue::List(
                 l.borrow()
                     .iter()
-                    .map(|x| go(x, depth + 1, budget))
+                    .map(|x| go(x, depth + 1, left))
                     .collect(),
             ),
-            Value::Tuple(t) => {
-                MetaValue::List(t.iter().map(|x| go(x, depth + 1, budget)).collect())
-            }
+            Value::Tuple(t) => MetaValue::List(t.iter().map(|x| go(x, depth + 1, left)).collect()),
             Value::Dict(d) => MetaValue::Dict(
                 d.borrow()
                     .iter()
-                    .map(|(k, v)| (go(k, depth + 1, budget), go(v, depth + 1, budget)))
+                    .map(|(k, v)| (go(k, depth + 1, left), go(v, depth + 1, left)))
                     .collect(),
             ),
             Value::Tensor(t) => MetaValue::Tensor {
@@ -555,8 +744,11 @@ fn to_meta(v: &Value) -> MetaValue {
             Value::Opaque(o) => MetaValue::Opaque(o.class.to_string()),
         }
     }
-    let mut budget = 200_000;
-    go(v, 0, &mut budget)
+    let mut left = Left {
+        nodes: 200_000,
+        bytes: 16 << 20,
+    };
+    go(v, 0, &mut left)
 }
 
 #[derive(Default)]
@@ -583,7 +775,52 @@ impl Notes {
     }
 }
 
+fn le<const N: usize>(b: &[u8]) -> [u8; N] {
+    let mut a = [0u8; N];
+    a.copy_from_slice(&b[..N]);
+    a
+}
+
+/// The view's elements in row-major order, converted by `conv` from their `es` bytes each.
+/// The caller has checked that every element lies inside `data`.
+fn gather<T>(
+    data: &[u8],
+    es: usize,
+    base: usize,
+    t: &TensorRef,
+    numel: usize,
+    contiguous: bool,
+    conv: impl Fn(&[u8]) -> T,
+) -> Vec<T> {
+    let mut out = Vec::with_capacity(numel);
+    if numel == 0 {
+        return out;
+    }
+    if contiguous {
+        out.extend(data[base * es..(base + numel) * es].chunks_exact(es).map(conv));
+        return out;
+    }
+    // An odometer over the indices; the offset moves by each stride (wrapping arithmetic: a
+    // dimension of size 1 may carry any stride, and the sum comes back in range).
+    let mut counter = vec![0usize; t.shape.len()];
+    let mut off = base;
+    for _ in 0..numel {
+        out.push(conv(&data[off * es..off * es + es]));
+        for d in (0..counter.len()).rev() {
+            counter[d] += 1;
+            off = off.wrapping_add(t.stride[d]);
+            if counter[d] < t.shape[d] {
+                break;
+            }
+            off = off.wrapping_sub(t.stride[d].wrapping_mul(t.shape[d]));
+            counter[d] = 0;
+        }
+    }
+    out
+}
+
 /// Copies a tensor view out of its storage bytes (little-endian), widening to f32 / i64.
+#[allow(clippy::too_many_arguments)]
 fn materialise(
     path: &Path,
     entry: &str,
@@ -592,28 +829,17 @@ fn materialise(
     data: &[u8],
     view_offset: u64,
     notes: &mut Notes,
+    spend: &mut Spend,
 ) -> Result<Tensor> {
     let dtype = t.storage.dtype;
     let es = dtype.size() as u64;
-    let base = view_offset + t.offset;
+    let base = view_offset.saturating_add(t.offset);
     let Some(numel) = t.shape.iter().try_fold(1usize, |a, &b| a.checked_mul(b)) else {
         return Err(Error::Format {
             path: path.to_path_buf(),
             msg: format!("tensor `{key}`: shape {:?} overflows", t.shape),
         });
     };
-    // A view may repeat elements (stride 0), but not without bound: a hostile file must not make
-    // us allocate terabytes from a few bytes of storage.
-    if numel as u64 > (data.len() as u64 / es) * 64 + 4096 {
-        return Err(Error::Format {
-            path: path.to_path_buf(),
-            msg: format!(
-                "tensor `{key}`: {numel} elements from a storage `{entry}` of {} bytes: refusing so \
-                 large a repeating view",
-                data.len()
-            ),
-        });
-    }
     let too_short = |need: u64| Error::StorageTooShort {
         path: path.to_path_buf(),
         entry: entry.to_string(),
@@ -623,7 +849,6 @@ fn materialise(
         need,
         have: data.len() as u64,
     };
-    // Element indices of the view, in row-major order.
     let mut contiguous = true;
     let mut expect = 1usize;
     for (&n, &s) in t.shape.iter().zip(&t.stride).rev() {
@@ -646,66 +871,49 @@ fn materialise(
     if need > data.len() as u64 {
         return Err(too_short(need));
     }
-    let idx: Box<dyn Iterator<Item = usize>> = if numel == 0 {
-        Box::new(std::iter::empty())
-    } else if contiguous {
-        Box::new(base as usize..base as usize + numel)
-    } else {
+    // Repeating views (stride 0) need little storage for many values: the budget bounds them.
+    let out_size: u64 = if dtype.is_float() { 4 } else { 8 };
+    spend.charge((numel as u64).saturating_mul(out_size), || {
+        format!(
+            "tensor `{key}` (shape {:?}, {}, in `{entry}`) needs {} bytes",
+            t.shape,
+            dtype.torch_name(),
+            (numel as u64).saturating_mul(out_size)
+        )
+    })?;
+    if numel > 0 && !contiguous {
         notes.strided += 1;
-        let mut out = Vec::with_capacity(numel);
-        let mut counter = vec![0usize; t.shape.len()];
-        for _ in 0..numel {
-            out.push(
-                base as usize
-                    + counter
-                        .iter()
-                        .zip(&t.stride)
-                        .map(|(c, s)| c * s)
-                        .sum::<usize>(),
-            );
-            for d in (0..counter.len()).rev() {
-                counter[d] += 1;
-                if counter[d] < t.shape[d] {
-                    break;
-                }
-                counter[d] = 0;
-            }
-        }
-        Box::new(out.into_iter())
-    };
+    }
+    let base = base as usize;
     let es = es as usize;
-    let at = |i: usize| &data[i * es..(i + 1) * es];
     let values = match dtype {
-        TorchDtype::F32 => TensorData::F32(
-            idx.map(|i| f32::from_le_bytes(at(i).try_into().unwrap()))
-                .collect(),
-        ),
-        TorchDtype::F64 => TensorData::F32(
-            idx.map(|i| f64::from_le_bytes(at(i).try_into().unwrap()) as f32)
-                .collect(),
-        ),
-        TorchDtype::F16 => TensorData::F32(
-            idx.map(|i| half::f16::from_le_bytes(at(i).try_into().unwrap()).to_f32())
-                .collect(),
-        ),
-        TorchDtype::BF16 => TensorData::F32(
-            idx.map(|i| half::bf16::from_le_bytes(at(i).try_into().unwrap()).to_f32())
-                .collect(),
-        ),
-        TorchDtype::I64 => TensorData::I64(
-            idx.map(|i| i64::from_le_bytes(at(i).try_into().unwrap()))
-                .collect(),
-        ),
-        TorchDtype::I32 => TensorData::I64(
-            idx.map(|i| i32::from_le_bytes(at(i).try_into().unwrap()) as i64)
-                .collect(),
-        ),
-        TorchDtype::I16 => TensorData::I64(
-            idx.map(|i| i16::from_le_bytes(at(i).try_into().unwrap()) as i64)
-                .collect(),
-        ),
-        TorchDtype::I8 => TensorData::I64(idx.map(|i| data[i] as i8 as i64).collect()),
-        TorchDtype::U8 | TorchDtype::Bool => TensorData::I64(idx.map(|i| data[i] as i64).collect()),
+        TorchDtype::F32 => TensorData::F32(gather(data, es, base, t, numel, contiguous, |b| {
+            f32::from_le_bytes(le(b))
+        })),
+        TorchDtype::F64 => TensorData::F32(gather(data, es, base, t, numel, contiguous, |b| {
+            f64::from_le_bytes(le(b)) as f32
+        })),
+        TorchDtype::F16 => TensorData::F32(gather(data, es, base, t, numel, contiguous, |b| {
+            half::f16::from_le_bytes(le(b)).to_f32()
+        })),
+        TorchDtype::BF16 => TensorData::F32(gather(data, es, base, t, numel, contiguous, |b| {
+            half::bf16::from_le_bytes(le(b)).to_f32()
+        })),
+        TorchDtype::I64 => TensorData::I64(gather(data, es, base, t, numel, contiguous, |b| {
+            i64::from_le_bytes(le(b))
+        })),
+        TorchDtype::I32 => TensorData::I64(gather(data, es, base, t, numel, contiguous, |b| {
+            i32::from_le_bytes(le(b)) as i64
+        })),
+        TorchDtype::I16 => TensorData::I64(gather(data, es, base, t, numel, contiguous, |b| {
+            i16::from_le_bytes(le(b)) as i64
+        })),
+        TorchDtype::I8 => TensorData::I64(gather(data, es, base, t, numel, contiguous, |b| {
+            b[0] as i8 as i64
+        })),
+        TorchDtype::U8 | TorchDtype::Bool => TensorData::I64(gather(data, es, base, t, numel, contiguous, |b| {
+            b[0] as i64
+        })),
     };
     if matches!(dtype, TorchDtype::F64 | TorchDtype::F16 | TorchDtype::BF16) {
         *notes.widened.entry(dtype).or_default() += 1;

@@ -231,6 +231,7 @@ fn unknown_meta_classes_are_refused_unless_allowed_as_inert() {
     assert_eq!(err.forbidden_global(), Some("mypkg.utils.Thing"));
     let opts = weights_convert::ReadOptions {
         extra_inert_globals: vec!["mypkg.utils.Thing".into()],
+        ..Default::default()
     };
     let ck = weights_convert::read_checkpoint_with(&path, &opts).unwrap();
     assert_eq!(ck.meta, Some(MetaValue::Opaque("mypkg.utils.Thing".into())));
@@ -611,13 +612,11 @@ fn storage_key_of(pth: &Path, tensor: &str) -> String {
         .read_to_end(&mut pkl)
         .unwrap();
     let v = pickle::decode(&pkl, 0, &[]).unwrap().value;
-    let Value::Dict(top) = v else { panic!() };
-    let Some(Value::Dict(sd)) = pickle::dict_get(&top.borrow(), "state_dict") else {
-        panic!()
-    };
-    let Some(Value::Tensor(t)) = pickle::dict_get(&sd.borrow(), tensor) else {
-        panic!()
-    };
+    let Value::Dict(top) = &v else { panic!() };
+    let sd = pickle::dict_get(&top.borrow(), "state_dict").unwrap();
+    let Value::Dict(sd) = &sd else { panic!() };
+    let t = pickle::dict_get(&sd.borrow(), tensor).unwrap();
+    let Value::Tensor(t) = &t else { panic!() };
     t.storage.key.clone()
 }
 
