@@ -164,11 +164,18 @@ macro_rules! score_config {
                 if self.score_thresholds.iter().any(|t| t.is_nan()) {
                     return bad("score_thresholds", "must be numbers");
                 }
-                if self.score_map == ScoreMap::Exp && !(self.exp_k.is_finite() && self.exp_k > 0.0) {
-                    return bad("exp_k", "must be > 0");
+                // Checked whatever the map: a later `--set ..score_map=exp` must not find a bad k.
+                if !(self.exp_k.is_finite() && self.exp_k > 0.0) {
+                    return bad("exp_k", "must be finite and > 0");
+                }
+                // Each alone too: `hlcf fuse` fills only the missing one from the set.
+                for (key, v) in [("score_min", self.score_min), ("score_max", self.score_max)] {
+                    if v.is_some_and(|v| !v.is_finite()) {
+                        return bad(key, "must be finite");
+                    }
                 }
                 if let (Some(lo), Some(hi)) = (self.score_min, self.score_max) {
-                    if !(lo.is_finite() && hi.is_finite() && hi >= lo) {
+                    if hi < lo {
                         return bad("score_min", "score_min and score_max must be finite, score_max >= score_min");
                     }
                 }
