@@ -26,6 +26,7 @@
 //!
 //! [semantic]
 //! prior = 0.3333333333333333
+//! relabel = true       # a 2D box of another class relabels the 3D box (the paper)
 //!
 //! [recovery]           # Detection Recovery's own keys: see recovery::RecoveryConfig
 //! ```
@@ -214,11 +215,16 @@ fn calibrate(map: ScoreMap, k: f64, lo: Option<f64>, hi: Option<f64>, s: f64) ->
 pub struct SemanticConfig {
     /// Class prior p (uniform over the three classes).
     pub prior: f64,
+    /// The paper's rule: a matched 2D box whose class differs takes over the label (and its
+    /// score). `false`: a 2D box of another class neither relabels nor confirms the 3D box (as if
+    /// unmatched in that view), so a one-class LiDAR detector keeps its label; measured on DEV,
+    /// Frustum PointNets' 2D set turns true Cars into Pedestrians / Cyclists otherwise.
+    pub relabel: bool,
 }
 
 impl Default for SemanticConfig {
     fn default() -> Self {
-        SemanticConfig { prior: 1.0 / 3.0 }
+        SemanticConfig { prior: 1.0 / 3.0, relabel: true }
     }
 }
 

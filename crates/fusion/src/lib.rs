@@ -5,6 +5,8 @@
 //! - [`semantic`]: Semantic Fusion, the probabilistic ensemble of labels and scores.
 //! - [`pipeline`]: the three steps on one frame, switchable one by one (the paper's ablations):
 //!   [`pipeline::fuse_frame`], and [`pipeline::match_and_fuse`] without recovery.
+//! - [`score_model`]: a fitted score fusion (logistic, monotone in the LiDAR score) that can
+//!   replace Semantic Fusion's rule-based score.
 //! - [`assign`]: rectangular linear sum assignment (Jonker-Volgenant / SciPy's algorithm).
 //!
 //! Every threshold lives in [`config::FusionConfig`]. Fusion knows nothing of Burn: points go
@@ -19,4 +21,5 @@ pub mod matching;
 pub mod pipeline;
 pub mod point_ops;
 pub mod recovery;
+pub mod score_model;
 pub mod semantic;

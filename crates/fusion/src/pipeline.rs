@@ -7,6 +7,7 @@ use crate::localizer::Localizer;
 use crate::matching::{match_boxes, LidarStatus, ViewInput};
 use crate::point_ops::PointOps;
 use crate::recovery::{recover, RecoveryInput};
+use crate::score_model::{BoxEvidence, ScoreModel, ViewEvidence};
 use crate::semantic::{self, Labelled};
 use geometry::{Calib, Det2d, Det3d, ImageSize, View};
 use serde::Serialize;
@@ -159,16 +160,86 @@ fn prepare_2d(dets: &[Det2d], cfg: &FusionConfig) -> (Vec<Det2d>, Vec<usize>) {
 
 /// Fuse one frame. `ops` and `loc` are used by Detection Recovery only.
 pub fn fuse_frame(input: &FrameInput, cfg: &FusionConfig, ops: &dyn PointOps, loc: &dyn Localizer) -> FrameOutput {
-    fuse_frame_with(input, cfg, Some((ops, loc)))
+    fuse_frame_with(input, cfg, Some((ops, loc)), None, Evidence::None).0
 }
 
 /// Bbox Matching + Semantic Fusion only (Detection Recovery off whatever the configuration says):
 /// what the benchmark times.
 pub fn match_and_fuse(input: &FrameInput, cfg: &FusionConfig) -> FrameOutput {
-    fuse_frame_with(input, cfg, None)
+    fuse_frame_with(input, cfg, None, None, Evidence::None).0
 }
 
-fn fuse_frame_with(input: &FrameInput, cfg: &FusionConfig, rec: Option<(&dyn PointOps, &dyn Localizer)>) -> FrameOutput {
+/// [`fuse_frame`] with a fitted score model: it replaces the rule-based score of every LiDAR box
+/// the pipeline outputs whose class it has a model for (matching, recovery and labels unchanged;
+/// recovered boxes keep their rule-based score). `ops` also counts the points inside the boxes
+/// when the model uses them (`input.points` must then be given).
+pub fn fuse_frame_scored(input: &FrameInput, cfg: &FusionConfig, model: &ScoreModel, ops: &dyn PointOps, loc: &dyn Localizer) -> FrameOutput {
+    let ev = if model.uses_points() { Evidence::WithPoints(ops) } else { Evidence::Plain };
+    fuse_frame_with(input, cfg, Some((ops, loc)), Some(model), ev).0
+}
+
+/// [`match_and_fuse`] with a fitted score model (no recovery, no points): what the benchmark times.
+pub fn match_and_fuse_scored(input: &FrameInput, cfg: &FusionConfig, model: &ScoreModel) -> FrameOutput {
+    fuse_frame_with(input, cfg, None, Some(model), Evidence::Plain).0
+}
+
+/// The evidence of every LiDAR box the pipeline outputs (Bbox Matching only, rule-based scores):
+/// the rows a score model is fitted on, as (index in `input.lidar`, evidence). `points`: count the
+/// points inside the boxes with it (needs `input.points`).
+pub fn lidar_evidence(input: &FrameInput, cfg: &FusionConfig, points: Option<&dyn PointOps>) -> Vec<(usize, BoxEvidence)> {
+    let ev = match points {
+        Some(ops) => Evidence::WithPoints(ops),
+        None => Evidence::Plain,
+    };
+    let (out, ev) = fuse_frame_with(input, cfg, None, None, ev);
+    out.dets
+        .iter()
+        .zip(ev)
+        .filter_map(|(d, e)| match d.origin {
+            Origin::Lidar { index, .. } => Some((index, e)),
+            Origin::Recovered => None,
+        })
+        .collect()
+}
+
+/// Whether (and how) the evidence of the LiDAR boxes is gathered.
+#[derive(Clone, Copy)]
+enum Evidence<'a> {
+    None,
+    Plain,
+    WithPoints(&'a dyn PointOps),
+}
+
+fn evidence_of(m: &crate::matching::MatchResult, i: usize, d: &Det3d, views: &[ViewInput]) -> BoxEvidence {
+    let view = |k: usize| -> ViewEvidence {
+        match m.views.get(k) {
+            Some(v) => ViewEvidence {
+                in_view: v.projected[i].is_some(),
+                matched: v.lidar_to_2d[i].map(|(j, iou)| (views[k].dets[j].class, views[k].dets[j].score, iou)),
+            },
+            None => ViewEvidence::default(),
+        }
+    };
+    let height_px = m.views.iter().find_map(|v| v.projected[i]).map_or(0.0, |b| b.height());
+    BoxEvidence {
+        class: d.class,
+        score: d.score,
+        left: view(0),
+        right: view(1),
+        height_px,
+        distance: d.bbox.x.hypot(d.bbox.y),
+        points: None,
+    }
+}
+
+fn fuse_frame_with(
+    input: &FrameInput,
+    cfg: &FusionConfig,
+    rec: Option<(&dyn PointOps, &dyn Localizer)>,
+    model: Option<&ScoreModel>,
+    evidence: Evidence,
+) -> (FrameOutput, Vec<BoxEvidence>) {
+    let mut ev_out: Vec<BoxEvidence> = Vec::new();
     let mut st = FrameStats {
         lidar_in: input.lidar.len(),
         left_in: input.left.len(),
@@ -209,8 +280,10 @@ fn fuse_frame_with(input: &FrameInput, cfg: &FusionConfig, rec: Option<(&dyn Poi
                     st.lidar_matched += 1;
                     let mut det = *d;
                     if cfg.modules.semantic {
+                        let relabel = cfg.semantic.relabel;
                         let mut got = m.matches_of(i).zip(views.iter()).map(|(mk, v)| {
                             mk.map(|(k, _)| Labelled::new(v.dets[k].class, v.dets[k].score))
+                                .filter(|l| relabel || l.class == d.class)
                         });
                         let l = got.next().flatten();
                         let r = got.next().flatten();
@@ -221,6 +294,9 @@ fn fuse_frame_with(input: &FrameInput, cfg: &FusionConfig, rec: Option<(&dyn Poi
                         det.class = f.class;
                         det.score = f.score;
                     }
+                    if !matches!(evidence, Evidence::None) {
+                        ev_out.push(evidence_of(&m, i, d, &views));
+                    }
                     let l = m.views[0].lidar_to_2d[i].map(|(k, _)| left_idx[k]);
                     let r = m.views.get(1).and_then(|v| v.lidar_to_2d[i]).map(|(k, _)| right_idx[k]);
                     out.push(FusedDet { det, origin: Origin::Lidar { index, left: l, right: r } });
@@ -229,6 +305,9 @@ fn fuse_frame_with(input: &FrameInput, cfg: &FusionConfig, rec: Option<(&dyn Poi
                     Unmatched::KeepDownweighted if d.score >= cfg.matching.unmatched_min_score => {
                         st.lidar_kept_unmatched += 1;
                         let det = Det3d { score: d.score * cfg.matching.unmatched_weight, ..*d };
+                        if !matches!(evidence, Evidence::None) {
+                            ev_out.push(evidence_of(&m, i, d, &views));
+                        }
                         out.push(FusedDet { det, origin: Origin::Lidar { index, left: None, right: None } });
                     }
                     _ => st.lidar_removed += 1,
@@ -266,6 +345,23 @@ fn fuse_frame_with(input: &FrameInput, cfg: &FusionConfig, rec: Option<(&dyn Poi
         st.right_unassigned = right_un.len();
     }
     st.lidar_out = out.len();
+    // The score model, on the LiDAR boxes output so far (with matching on, each has its evidence).
+    if ev_out.len() == out.len() && !ev_out.is_empty() {
+        if let (Evidence::WithPoints(ops), Some(pts)) = (evidence, input.points) {
+            let boxes: Vec<geometry::Box3d> = out.iter().map(|f| f.det.bbox).collect();
+            let (counts, _) = ops.points_in_boxes(pts, &boxes);
+            for (e, c) in ev_out.iter_mut().zip(counts) {
+                e.points = Some(c);
+            }
+        }
+        if let Some(md) = model {
+            for (f, e) in out.iter_mut().zip(&ev_out) {
+                if let Some(s) = md.score(e) {
+                    f.det.score = s;
+                }
+            }
+        }
+    }
 
     st.recovery = if !cfg.modules.recovery || rec.is_none() {
         RecoveryRun::Off
@@ -293,6 +389,6 @@ fn fuse_frame_with(input: &FrameInput, cfg: &FusionConfig, rec: Option<(&dyn Poi
         out.extend(r.dets.into_iter().map(|det| FusedDet { det, origin: Origin::Recovered }));
     }
     st.out = out.len();
-    FrameOutput { dets: out, stats: st }
+    (FrameOutput { dets: out, stats: st }, ev_out)
 }
 
