@@ -1490,6 +1490,30 @@ mod tests {
     }
 
     #[test]
+    fn a_million_nested_tuples_drop_without_recursion() {
+        // with the depth budget lifted the value is built; the derived drop would recurse a
+        // million frames deep (and overflow this thread's 2 MB stack), the iterative one does not
+        let lim = Limits {
+            max_depth: u32::MAX,
+            max_containers: 2_000_000,
+            max_values: 2_000_000,
+            ..Limits::default()
+        };
+        let mut pkl = vec![0x80, 2, b'N'];
+        pkl.extend(std::iter::repeat_n(0x85u8, 1_000_000));
+        pkl.push(b'.');
+        let v = decode_with(&pkl, 0, &[], &lim).ok().unwrap().value;
+        assert_eq!(describe(&v), "((((<1 item(s)>))))");
+        drop(v);
+        // the default budget refuses it at the 257th level
+        let err = decode(&pkl, 0, &[]).err().unwrap();
+        assert!(
+            matches!(err, PickleError::Budget { budget: "nesting depth", limit: 256, offset: 259 }),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn limits_name_the_budget() {
         let lim = Limits {
             max_opcodes: 5,
