@@ -117,25 +117,29 @@ impl BoxEvidence {
 
     /// The feature vector ([`feature_names`]`(points)`), written into `out`.
     pub fn features_into(&self, points: bool, out: &mut Vec<f64>) {
+        let (f, n) = self.features(points);
         out.clear();
+        out.extend_from_slice(&f[..n]);
+    }
+
+    /// The feature vector on the stack (no allocation on the fusion's path) and its length.
+    pub fn features(&self, points: bool) -> ([f64; FEATURES.len() + 1], usize) {
         let m = self.matched() as u8 as f64;
         let un = (!self.matched() && (self.left.in_view || self.right.in_view)) as u8 as f64;
         let lg = logit(self.score);
         let s = if self.score.is_finite() { self.score.clamp(0.0, 1.0) } else { 0.0 };
-        out.extend_from_slice(&[s, lg, lg * m]);
-        for v in [&self.left, &self.right] {
-            let (matched, iou, s2, agree) = match v.matched {
-                Some((c, s2, iou)) => (1.0, iou, s2, (c == self.class) as u8 as f64),
-                None => (0.0, 0.0, 0.0, 0.0),
-            };
-            out.extend_from_slice(&[v.in_view as u8 as f64, matched, iou, s2, agree]);
-        }
+        let view = |v: &ViewEvidence| match v.matched {
+            Some((c, s2, iou)) => [v.in_view as u8 as f64, 1.0, iou, s2, (c == self.class) as u8 as f64],
+            None => [v.in_view as u8 as f64, 0.0, 0.0, 0.0, 0.0],
+        };
+        let (l, r) = (view(&self.left), view(&self.right));
         let lh = self.height_px.max(1.0).ln();
         let d = self.distance / 10.0;
-        out.extend_from_slice(&[un, un * lh, lh, d, un * d]);
-        if points {
-            out.push((self.points.unwrap_or(0) as f64).ln_1p());
-        }
+        let p = if points { (self.points.unwrap_or(0) as f64).ln_1p() } else { 0.0 };
+        let f = [
+            s, lg, lg * m, l[0], l[1], l[2], l[3], l[4], r[0], r[1], r[2], r[3], r[4], un, un * lh, lh, d, un * d, p,
+        ];
+        (f, FEATURES.len() + points as usize)
     }
 }
 
@@ -516,9 +520,8 @@ impl ScoreModel {
     pub fn score(&self, e: &BoxEvidence) -> Option<f64> {
         let k = self.by_class[e.class.index()]?;
         let c = &self.classes[k];
-        let mut f = Vec::with_capacity(c.weights.len());
-        e.features_into(self.points, &mut f);
-        let z = c.bias + f.iter().zip(&c.weights).map(|(x, w)| x * w).sum::<f64>();
+        let (f, n) = e.features(self.points);
+        let z = c.bias + f[..n].iter().zip(&c.weights).map(|(x, w)| x * w).sum::<f64>();
         Some(1.0 / (1.0 + (-z).exp()))
     }
 }
