@@ -250,3 +250,43 @@ fn relabel_false_keeps_the_lidar_label_and_takes_no_confirmation_from_another_cl
     assert_eq!(kept.dets[0].det, paper.dets[0].det);
     assert!((kept.dets[0].det.score - 0.9 * 0.8 * 3.0).abs() < 1e-12);
 }
+
+#[test]
+fn points_inside_the_boxes_reach_the_evidence_and_a_points_model() {
+    use fusion::localizer::GeometricBaseline;
+    use fusion::pipeline::{fuse_frame_scored, lidar_evidence};
+    use fusion::point_ops::CpuPointOps;
+    let c = calib();
+    let lidar = vec![car(20.0, 0.0, 0.9), car(30.0, 6.0, 0.7)];
+    // 25 points inside the first box, 3 outside both.
+    let mut points: Vec<[f32; 4]> = (0..25).map(|k| [19.0 + 0.08 * k as f32, 0.1, -0.5, 0.3]).collect();
+    points.extend([[50.0, 0.0, 0.0, 0.1], [10.0, 10.0, 0.0, 0.1], [30.0, 6.0, 5.0, 0.1]]);
+    let left = vec![Det2d { bbox: c.project_box(View::Left, &lidar[0].bbox, SIZE).unwrap(), class: Class::Car, score: 0.8 }];
+    let input = FrameInput { calib: &c, left_size: SIZE, right_size: None, lidar: &lidar, left: &left, right: None, points: Some(&points) };
+    let cfg = FusionConfig::default();
+    let ev = lidar_evidence(&input, &cfg, Some(&CpuPointOps));
+    assert_eq!(ev.iter().map(|(i, e)| (*i, e.points)).collect::<Vec<_>>(), vec![(0, Some(25)), (1, Some(0))]);
+    assert_eq!(lidar_evidence(&input, &cfg, None)[0].1.points, None);
+
+    // A population where the point count decides: the points model learns a positive weight.
+    let mut rng = StdRng::seed_from_u64(9);
+    let samples: Vec<Sample> = (0..4000)
+        .map(|_| {
+            let n: u32 = rng.random_range(0..200);
+            let tp = rng.random_bool(if n > 50 { 0.8 } else { 0.2 });
+            Sample { evidence: BoxEvidence { points: Some(n), ..evidence(0.5, None, 60.0, 20.0) }, target: tp as u8 as f64 }
+        })
+        .collect();
+    let opts = FitOptions { points: true, ..FitOptions::default() };
+    let m = ScoreModel::fit(&samples, &ids(5), &cfg, &opts).unwrap();
+    assert!(m.uses_points() && m.features.last().unwrap() == "log1p_points");
+    assert!(*m.classes[0].weights.last().unwrap() > 0.0);
+    let back = ScoreModel::from_toml_str(&m.to_toml_string(), "points.toml").unwrap();
+    assert!(back.uses_points());
+    let out = fuse_frame_scored(&input, &cfg, &m, &CpuPointOps, &GeometricBaseline::default());
+    let want = m.score(&ev[0].1).unwrap();
+    assert!((out.dets[0].det.score - want).abs() < 1e-12);
+    // Without the count the model would score the box lower (log1p(25) x a positive weight).
+    let without = m.score(&BoxEvidence { points: Some(0), ..ev[0].1 }).unwrap();
+    assert!(want > without);
+}
