@@ -598,9 +598,9 @@ fn newton(z: &[f64], y: &[f64], d: usize, fixed: &[usize], l2: f64) -> (f64, Vec
     let softplus = |x: f64| if x > 0.0 { x + (-x).exp().ln_1p() } else { x.exp().ln_1p() };
     let objective = |t: &DVector<f64>| -> (f64, f64) {
         let mut ll = 0.0;
-        for i in 0..n {
+        for (i, yi) in y.iter().enumerate() {
             let e = eta(t, i);
-            ll += softplus(e) - y[i] * e;
+            ll += softplus(e) - yi * e;
         }
         let pen = 0.5 * l2 * t.rows(1, p - 1).norm_squared();
         (ll + pen, ll)
