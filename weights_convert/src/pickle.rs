@@ -1477,6 +1477,16 @@ mod tests {
     }
 
     #[test]
+    fn decoded_dicts_keep_python_semantics() {
+        // {"a": 1, "b": 2, "a": 3} by SETITEMS, then d["b"] = 4 by SETITEM
+        let pkl = b"\x80\x02}(\x8c\x01aK\x01\x8c\x01bK\x02\x8c\x01aK\x03u\x8c\x01bK\x04s.";
+        let v = decode(pkl, 0, &[]).ok().unwrap().value;
+        assert_eq!(describe(&v), "{\"a\": 3, \"b\": 4}");
+        let Value::Dict(d) = &v else { panic!() };
+        assert!(matches!(d.borrow().get_str("b"), Some(Value::Int(4))));
+    }
+
+    #[test]
     fn describe_is_bounded_on_cyclic_values() {
         let l = Rc::new(RefCell::new(Vec::new()));
         let v = Value::List(l.clone());
