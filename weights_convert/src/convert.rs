@@ -152,7 +152,10 @@ impl std::fmt::Display for NonFinite {
             self.tensors.len()
         )?;
         for (k, bad, n, first, v) in self.tensors.iter().take(20) {
-            write!(f, "\n  {k}: {bad} of {n} value(s), the first at element {first} ({v})")?;
+            write!(
+                f,
+                "\n  {k}: {bad} of {n} value(s), the first at element {first} ({v})"
+            )?;
         }
         if self.tensors.len() > 20 {
             write!(f, "\n  ... and {} more", self.tensors.len() - 20)?;
@@ -376,12 +379,13 @@ pub fn convert_to_bytes_with(
         if !is_buffer(&m.name) {
             parameters += t.numel() as u64;
         }
-        let view = safetensors::tensor::TensorView::new(*dt, t.shape.clone(), bytes).map_err(|e| {
-            Error::Format {
-                path: ckpt.path.clone(),
-                msg: format!("tensor `{}`: cannot be written as safetensors: {e}", m.name),
-            }
-        })?;
+        let view =
+            safetensors::tensor::TensorView::new(*dt, t.shape.clone(), bytes).map_err(|e| {
+                Error::Format {
+                    path: ckpt.path.clone(),
+                    msg: format!("tensor `{}`: cannot be written as safetensors: {e}", m.name),
+                }
+            })?;
         views.push((m.name.clone(), view));
     }
     let widened = dtypes
@@ -415,12 +419,11 @@ pub fn convert_to_bytes_with(
         "key_mapping".into(),
         "identity; dropped: *.num_batches_tracked".into(),
     );
-    let bytes = safetensors::serialize(views, Some(metadata.clone())).map_err(|e| {
-        Error::Format {
+    let bytes =
+        safetensors::serialize(views, Some(metadata.clone())).map_err(|e| Error::Format {
             path: ckpt.path.clone(),
             msg: format!("cannot serialise as safetensors: {e}"),
-        }
-    })?;
+        })?;
     let summary = Summary {
         source: ckpt.path.clone(),
         output: None,
@@ -478,9 +481,12 @@ fn write_atomic(output: &Path, bytes: &[u8]) -> Result<()> {
         use std::os::unix::fs::PermissionsExt;
         builder.permissions(std::fs::Permissions::from_mode(0o666));
     }
-    let mut tmp = builder
-        .tempfile_in(&dir)
-        .map_err(|e| out_err(format!("cannot create a temporary file in {}: {e}", dir.display())))?;
+    let mut tmp = builder.tempfile_in(&dir).map_err(|e| {
+        out_err(format!(
+            "cannot create a temporary file in {}: {e}",
+            dir.display()
+        ))
+    })?;
     std::io::Write::write_all(&mut tmp, bytes)
         .and_then(|_| tmp.as_file().sync_all())
         .map_err(|e| out_err(e.to_string()))?;

@@ -397,10 +397,20 @@ fn describe_into(v: &Value, depth: u32, out: &mut String) {
             let _ = write!(out, "global {g:?}");
         }
         Value::Storage(s) => {
-            let _ = write!(out, "<storage {} of {} elements>", s.dtype.torch_name(), s.numel);
+            let _ = write!(
+                out,
+                "<storage {} of {} elements>",
+                s.dtype.torch_name(),
+                s.numel
+            );
         }
         Value::Tensor(t) => {
-            let _ = write!(out, "<tensor {} {:?}>", t.storage.dtype.torch_name(), t.shape);
+            let _ = write!(
+                out,
+                "<tensor {} {:?}>",
+                t.storage.dtype.torch_name(),
+                t.shape
+            );
         }
         Value::Dtype(d) => {
             let _ = write!(out, "torch.{}", d.torch_name());
@@ -760,15 +770,13 @@ fn persistent_load(pid: &Value, offset: usize, b: &mut Budget) -> Result<Value, 
         other => return Err(bad(format!("persistent id key is a {}", other.kind()))),
     };
     let location = t[3].as_str().unwrap_or("").to_string();
-    b.bytes(key.len() + location.len() + std::mem::size_of::<StorageRef>(), offset)?;
+    b.bytes(
+        key.len() + location.len() + std::mem::size_of::<StorageRef>(),
+        offset,
+    )?;
     let numel = match &t[4] {
         Value::Int(n) if *n >= 0 => *n as u64,
-        other => {
-            return Err(bad(format!(
-                "persistent id numel is {}",
-                describe(other)
-            )))
-        }
+        other => return Err(bad(format!("persistent id numel is {}", describe(other)))),
     };
     let mut view_offset = 0;
     // Legacy format: (view_key, offset, view_size) when the tensor's storage was a view.
@@ -782,10 +790,7 @@ fn persistent_load(pid: &Value, offset: usize, b: &mut Budget) -> Result<Value, 
                 key = s.to_string();
             }
         } else {
-            return Err(bad(format!(
-                "unsupported storage view {}",
-                describe(&t[5])
-            )));
+            return Err(bad(format!("unsupported storage view {}", describe(&t[5]))));
         }
     }
     Ok(Value::Storage(Rc::new(StorageRef {
@@ -829,7 +834,12 @@ fn to_usize_vec(v: &Value, what: &str, offset: usize) -> Result<Vec<usize>, Pick
 }
 
 /// `REDUCE` / `NEWOBJ`: builds a value from an allowed tag and its arguments. Nothing is called.
-fn apply(callable: &Value, args: &Value, offset: usize, b: &mut Budget) -> Result<Value, PickleError> {
+fn apply(
+    callable: &Value,
+    args: &Value,
+    offset: usize,
+    b: &mut Budget,
+) -> Result<Value, PickleError> {
     let bad = |msg: String| PickleError::Malformed { offset, msg };
     let Value::Tuple(args_v) = args else {
         return Err(bad(format!(
@@ -865,12 +875,7 @@ fn apply(callable: &Value, args: &Value, offset: usize, b: &mut Budget) -> Resul
             };
             let offset_el = match &args_v[1] {
                 Value::Int(i) if *i >= 0 => *i as u64,
-                other => {
-                    return Err(bad(format!(
-                        "tensor storage offset is {}",
-                        describe(other)
-                    )))
-                }
+                other => return Err(bad(format!("tensor storage offset is {}", describe(other)))),
             };
             let shape = to_usize_vec(&args_v[2], "size", offset)?;
             let stride = to_usize_vec(&args_v[3], "stride", offset)?;
@@ -1089,7 +1094,9 @@ pub fn decode_with(
     }
     macro_rules! pop {
         ($at:expr) => {
-            stack.pop().ok_or_else(|| malformed!($at, "stack underflow"))?
+            stack
+                .pop()
+                .ok_or_else(|| malformed!($at, "stack underflow"))?
         };
     }
     macro_rules! pop_mark {
@@ -1103,7 +1110,9 @@ pub fn decode_with(
     }
     macro_rules! top {
         ($at:expr) => {
-            stack.last().ok_or_else(|| malformed!($at, "stack underflow"))?
+            stack
+                .last()
+                .ok_or_else(|| malformed!($at, "stack underflow"))?
         };
     }
 
@@ -1227,7 +1236,11 @@ pub fn decode_with(
             }
             b']' | 0x8f => {
                 let l = Rc::new(RefCell::new(Vec::new()));
-                let v = if op == b']' { Value::List(l) } else { Value::Set(l) };
+                let v = if op == b']' {
+                    Value::List(l)
+                } else {
+                    Value::Set(l)
+                };
                 b.container(&v, std::iter::empty(), at)?;
                 stack.push(v);
             }
@@ -1473,7 +1486,10 @@ mod tests {
         assert!(matches!(d.get_str("a"), Some(Value::Int(3))));
         assert!(d.get_str("c").is_none());
         let list = Value::List(Rc::new(RefCell::new(Vec::new())));
-        assert!(d.insert(list, Value::None).unwrap_err().contains("unhashable"));
+        assert!(d
+            .insert(list, Value::None)
+            .unwrap_err()
+            .contains("unhashable"));
     }
 
     #[test]
@@ -1518,7 +1534,14 @@ mod tests {
         // the default budget refuses it at the 257th level
         let err = decode(&pkl, 0, &[]).err().unwrap();
         assert!(
-            matches!(err, PickleError::Budget { budget: "nesting depth", limit: 256, offset: 259 }),
+            matches!(
+                err,
+                PickleError::Budget {
+                    budget: "nesting depth",
+                    limit: 256,
+                    offset: 259
+                }
+            ),
             "{err}"
         );
     }
@@ -1532,7 +1555,14 @@ mod tests {
         let pkl = b"\x80\x02NNNNNNNN.";
         let err = decode_with(pkl, 0, &[], &lim).err().unwrap();
         assert!(
-            matches!(err, PickleError::Budget { budget: "opcodes", limit: 5, .. }),
+            matches!(
+                err,
+                PickleError::Budget {
+                    budget: "opcodes",
+                    limit: 5,
+                    ..
+                }
+            ),
             "{err}"
         );
         assert!(err.to_string().contains("opcodes budget (5)"), "{err}");

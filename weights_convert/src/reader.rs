@@ -383,7 +383,11 @@ fn read_zip(
         if buf.len() as u64 != declared {
             return Err(zip_err(format!(
                 "entry `{name}` inflates to {} {} bytes, its header declares {declared}",
-                if buf.len() as u64 > declared { "more than" } else { "only" },
+                if buf.len() as u64 > declared {
+                    "more than"
+                } else {
+                    "only"
+                },
                 buf.len().min(declared as usize)
             )));
         }
@@ -404,11 +408,13 @@ fn read_zip(
     });
     let pkl = read_entry(&pkl_name, spend)?
         .ok_or_else(|| zip_err(format!("entry `{pkl_name}` vanished")))?;
-    let decoded = pickle::decode_with(&pkl, 0, &opts.extra_inert_globals, &limits.pickle)
-        .map_err(|err| Error::Pickle {
-            path: path.to_path_buf(),
-            entry: pkl_name.clone(),
-            err,
+    let decoded =
+        pickle::decode_with(&pkl, 0, &opts.extra_inert_globals, &limits.pickle).map_err(|err| {
+            Error::Pickle {
+                path: path.to_path_buf(),
+                entry: pkl_name.clone(),
+                err,
+            }
         })?;
     drop(pkl);
     let (sd, wrapped, top_level_keys, meta) = split_top(path, &decoded.value)?;
@@ -432,7 +438,9 @@ fn read_zip(
                 d
             }
         };
-        tensors.push(materialise(path, &entry, &key, &t, &data, 0, &mut notes, spend)?);
+        tensors.push(materialise(
+            path, &entry, &key, &t, &data, 0, &mut notes, spend,
+        )?);
     }
     Ok(Checkpoint {
         path: path.to_path_buf(),
@@ -460,17 +468,13 @@ fn read_legacy(
         msg,
     };
     let pk = |what: &str, start: usize| {
-        pickle::decode_with(
-            bytes,
-            start,
-            &opts.extra_inert_globals,
-            &opts.limits.pickle,
+        pickle::decode_with(bytes, start, &opts.extra_inert_globals, &opts.limits.pickle).map_err(
+            |err| Error::Pickle {
+                path: path.to_path_buf(),
+                entry: format!("legacy {what} pickle"),
+                err,
+            },
         )
-        .map_err(|err| Error::Pickle {
-            path: path.to_path_buf(),
-            entry: format!("legacy {what} pickle"),
-            err,
-        })
     };
     let magic = pk("magic-number", 0)?;
     match &magic.value {
@@ -626,7 +630,9 @@ type Top = (
 
 /// A dict key for messages and [`Checkpoint::top_level_keys`].
 fn key_name(k: &Value) -> String {
-    k.as_str().map(str::to_string).unwrap_or_else(|| describe(k))
+    k.as_str()
+        .map(str::to_string)
+        .unwrap_or_else(|| describe(k))
 }
 
 /// Finds the state_dict: `obj["state_dict"]` of a wrapping dict, or `obj` itself.
@@ -721,12 +727,9 @@ fn to_meta(v: &Value) -> MetaValue {
             Value::Str(s) if copy(s.len()) => MetaValue::Str(s.to_string()),
             Value::Bytes(b) if copy(b.len()) => MetaValue::Bytes(b.to_vec()),
             Value::Str(_) | Value::Bytes(_) => MetaValue::Opaque("<too large>".into()),
-            Value::List(l) | Value::Set(l) => MetaValue::List(
-                l.borrow()
-                    .iter()
-                    .map(|x| go(x, depth + 1, left))
-                    .collect(),
-            ),
+            Value::List(l) | Value::Set(l) => {
+                MetaValue::List(l.borrow().iter().map(|x| go(x, depth + 1, left)).collect())
+            }
             Value::Tuple(t) => MetaValue::List(t.iter().map(|x| go(x, depth + 1, left)).collect()),
             Value::Dict(d) => MetaValue::Dict(
                 d.borrow()
@@ -797,7 +800,11 @@ fn gather<T>(
         return out;
     }
     if contiguous {
-        out.extend(data[base * es..(base + numel) * es].chunks_exact(es).map(conv));
+        out.extend(
+            data[base * es..(base + numel) * es]
+                .chunks_exact(es)
+                .map(conv),
+        );
         return out;
     }
     // An odometer over the indices; the offset moves by each stride (wrapping arithmetic: a
@@ -911,9 +918,11 @@ fn materialise(
         TorchDtype::I8 => TensorData::I64(gather(data, es, base, t, numel, contiguous, |b| {
             b[0] as i8 as i64
         })),
-        TorchDtype::U8 | TorchDtype::Bool => TensorData::I64(gather(data, es, base, t, numel, contiguous, |b| {
-            b[0] as i64
-        })),
+        TorchDtype::U8 | TorchDtype::Bool => {
+            TensorData::I64(gather(data, es, base, t, numel, contiguous, |b| {
+                b[0] as i64
+            }))
+        }
     };
     if matches!(dtype, TorchDtype::F64 | TorchDtype::F16 | TorchDtype::BF16) {
         *notes.widened.entry(dtype).or_default() += 1;

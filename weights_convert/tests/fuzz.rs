@@ -114,7 +114,10 @@ fn crafted_zips() -> Vec<Vec<(String, Vec<u8>)>> {
     b.stride = vec![0, 1];
     b.numel = 6;
     out.push(vec![
-        ("archive/data.pkl".to_string(), state_dict_pickle(&[t, b], true)),
+        (
+            "archive/data.pkl".to_string(),
+            state_dict_pickle(&[t, b], true),
+        ),
         ("archive/data/0".to_string(), f32s(6)),
         ("archive/version".to_string(), b"3\n".to_vec()),
     ]);
@@ -126,21 +129,55 @@ fn crafted_zips() -> Vec<Vec<(String, Vec<u8>)>> {
 fn crafted_pickles() -> Vec<Vec<u8>> {
     let mut v = Vec::new();
     let mut p = Pickle::new();
-    p.op(b"}(").str("set").global("builtins", "set").op(b"](K\x01K\x02e").op(&[0x85]).op(b"R");
-    p.str("fs").global("builtins", "frozenset").op(b")").op(&[0x85]).op(b"R");
-    p.str("b").global("_codecs", "encode").str("\u{e9}t\u{e9}").str("latin1").op(&[0x86]).op(b"R");
-    p.str("np").global("numpy.core.multiarray", "scalar").op(b"N").op(&[0x85]).op(b"R");
-    p.str("obj").global("copyreg", "_reconstructor").global("builtins", "object").op(b"N").op(&[0x86]);
+    p.op(b"}(")
+        .str("set")
+        .global("builtins", "set")
+        .op(b"](K\x01K\x02e")
+        .op(&[0x85])
+        .op(b"R");
+    p.str("fs")
+        .global("builtins", "frozenset")
+        .op(b")")
+        .op(&[0x85])
+        .op(b"R");
+    p.str("b")
+        .global("_codecs", "encode")
+        .str("\u{e9}t\u{e9}")
+        .str("latin1")
+        .op(&[0x86])
+        .op(b"R");
+    p.str("np")
+        .global("numpy.core.multiarray", "scalar")
+        .op(b"N")
+        .op(&[0x85])
+        .op(b"R");
+    p.str("obj")
+        .global("copyreg", "_reconstructor")
+        .global("builtins", "object")
+        .op(b"N")
+        .op(&[0x86]);
     p.op(b"R}").str("x").op(b"K\x05sb");
-    p.str("hb").global("mmengine.logging.history_buffer", "HistoryBuffer").op(b")").op(&[0x81]);
-    p.str("t").op(b"(I01\nI00\nI42\nG?\xf0\x00\x00\x00\x00\x00\x00\x8a\x09").op(&[1; 9]).op(b"tp7\n");
+    p.str("hb")
+        .global("mmengine.logging.history_buffer", "HistoryBuffer")
+        .op(b")")
+        .op(&[0x81]);
+    p.str("t")
+        .op(b"(I01\nI00\nI42\nG?\xf0\x00\x00\x00\x00\x00\x00\x8a\x09")
+        .op(&[1; 9])
+        .op(b"tp7\n");
     p.str("t2").op(b"g7\n");
     p.str("long").op(b"\x8a\x02\xff\x7f").op(b"u");
     v.push(p.stop());
     let t = CraftTensor::f32("w", "0", &[2, 2]);
     let mut p = Pickle::new();
     p.global("collections", "OrderedDict").op(b")R(").str("w");
-    p.global("torch._utils", "_rebuild_parameter").mark().tensor(&t).op(&[0x88]).global("collections", "OrderedDict").op(b")Rt").op(b"R");
+    p.global("torch._utils", "_rebuild_parameter")
+        .mark()
+        .tensor(&t)
+        .op(&[0x88])
+        .global("collections", "OrderedDict")
+        .op(b")Rt")
+        .op(b"R");
     p.op(b"q\x05").str("w2").op(b"h\x05u");
     v.push(p.stop());
     v
@@ -183,8 +220,23 @@ fn crafted_legacy() -> Vec<u8> {
 
 const OPCODES: &[u8] = b"()0125NIJKMGXBCQRabcdeghjlpqrstu}]\x80\x81\x85\x86\x87\x88\x89\x8a\x8b\x8c\x8d\x8e\x8f\x90\x91\x92\x93\x94\x95\x96.";
 const INTERESTING_U32: &[u32] = &[
-    0, 1, 2, 7, 8, 0x7f, 0x80, 0xff, 0x100, 0xffff, 0x1_0000, 0x7fff_ffff, 0x8000_0000,
-    0xffff_fff0, 0xffff_ffff, 1 << 30, 1 << 20,
+    0,
+    1,
+    2,
+    7,
+    8,
+    0x7f,
+    0x80,
+    0xff,
+    0x100,
+    0xffff,
+    0x1_0000,
+    0x7fff_ffff,
+    0x8000_0000,
+    0xffff_fff0,
+    0xffff_ffff,
+    1 << 30,
+    1 << 20,
 ];
 
 /// A few stacked mutations of a byte string.
@@ -195,7 +247,11 @@ fn mutate_bytes(rng: &mut StdRng, b: &mut Vec<u8>, other: &[u8]) {
     };
     for _ in 0..n {
         let len = b.len();
-        let pos = if len == 0 { 0 } else { rng.random_range(0..len) };
+        let pos = if len == 0 {
+            0
+        } else {
+            rng.random_range(0..len)
+        };
         match rng.random_range(0..12) {
             0 if len > 0 => b[pos] ^= 1 << rng.random_range(0..8),
             1 if len > 0 => b[pos] = rng.random(),
@@ -283,9 +339,10 @@ fn campaign(
     target: impl Fn(&[u8]) -> Result<bool, String>,
 ) {
     let cases = cases(smoke);
-    let base = seed() ^ name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, x| {
-        (h ^ x as u64).wrapping_mul(0x100_0000_01b3)
-    });
+    let base = seed()
+        ^ name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, x| {
+            (h ^ x as u64).wrapping_mul(0x100_0000_01b3)
+        });
     let crash_dir = std::env::var_os("HLCF_FUZZ_CRASH_DIR").map(PathBuf::from);
     let t0 = Instant::now();
     let mut slowest = Duration::ZERO;
@@ -403,7 +460,9 @@ fn fuzz_pickle_decoder() {
     seeds.push(std::fs::read(fixture("tiny_pointpillars_legacy.pth")).unwrap()[..4096].to_vec());
     for s in &seeds {
         // each seed decodes (a mutated seed is then the only source of errors)...
-        pickle::decode(s, 0, &[]).map_err(|e| e.to_string()).unwrap();
+        pickle::decode(s, 0, &[])
+            .map_err(|e| e.to_string())
+            .unwrap();
     }
     // ... but the self-containing persistent id
     seeds.push(b"\x80\x02]q\x00h\x00a\x85Q.".to_vec());
@@ -443,7 +502,10 @@ fn fuzz_zip_bytes() {
     let seeds: Vec<Vec<u8>> = fixture_zips()
         .iter()
         .map(|e| build_zip(e, &[]))
-        .chain(["tiny_pointpillars.pth", "tiny_dtypes.pth"].map(|f| std::fs::read(fixture(f)).unwrap()))
+        .chain(
+            ["tiny_pointpillars.pth", "tiny_dtypes.pth"]
+                .map(|f| std::fs::read(fixture(f)).unwrap()),
+        )
         .collect();
     let contract = tiny_contract();
     campaign(
@@ -497,7 +559,8 @@ fn fuzz_zip_entries() {
                     2 => {
                         // rename to another entry's name (missing / repeated storages)
                         let j = rng.random_range(0..entries.len());
-                        entries[i].0 = entries[j].0.clone() + ["", "x", "/"][rng.random_range(0..3)];
+                        entries[i].0 =
+                            entries[j].0.clone() + ["", "x", "/"][rng.random_range(0..3)];
                     }
                     3 => {
                         let (n, d) = pick(rng, other).clone();

@@ -84,10 +84,21 @@ fn assert_refused(input: &Path, contract: Option<&Path>, needles: &[&str]) -> Ou
         o.cpu_s,
         o.wall_s,
         o.maxrss_kb / 1024,
-        o.stderr.lines().next().unwrap_or("").chars().take(300).collect::<String>()
+        o.stderr
+            .lines()
+            .next()
+            .unwrap_or("")
+            .chars()
+            .take(300)
+            .collect::<String>()
     );
     assert_eq!(o.signal, None, "{name}: killed by a signal\n{}", o.stderr);
-    assert_eq!(o.code, Some(1), "{name}: not the error status\n{}", o.stderr);
+    assert_eq!(
+        o.code,
+        Some(1),
+        "{name}: not the error status\n{}",
+        o.stderr
+    );
     assert!(
         o.stderr.starts_with("weights_convert: error: ") && o.stderr.contains(&name),
         "{name}: the error does not name the file:\n{}",
@@ -154,7 +165,10 @@ fn a_self_containing_persistent_id() {
     assert_refused(
         &z,
         None,
-        &["archive/data.pkl", "unsupported persistent id ([[[<1 item(s)>]]])"],
+        &[
+            "archive/data.pkl",
+            "unsupported persistent id ([[[<1 item(s)>]]])",
+        ],
     );
 }
 
@@ -165,7 +179,11 @@ fn a_million_nested_tuples() {
     pkl.extend(std::iter::repeat_n(0x85u8, 1_000_000));
     pkl.push(b'.');
     let z = zip_with_pickle(dir.path(), "nested.pth", &pkl, &[]);
-    assert_refused(&z, None, &["archive/data.pkl", "nesting depth budget (256)"]);
+    assert_refused(
+        &z,
+        None,
+        &["archive/data.pkl", "nesting depth budget (256)"],
+    );
     let raw = dir.path().join("nested_legacy.pth");
     std::fs::write(&raw, &pkl).unwrap();
     assert_refused(&raw, None, &["nesting depth budget (256)"]);
@@ -227,7 +245,11 @@ fn a_cyclic_meta_is_read_bounded() {
     // into plain data with bounded depth; the empty state_dict then does not match the contract
     let dir = tempfile::tempdir().unwrap();
     let mut p = Pickle::new();
-    p.op(b"}").str("meta").op(b"]q\x00h\x00a}").str("l").op(b"h\x00sa");
+    p.op(b"}")
+        .str("meta")
+        .op(b"]q\x00h\x00a}")
+        .str("l")
+        .op(b"h\x00sa");
     p.op(b"s").str("state_dict").op(b"}s");
     let z = zip_with_pickle(dir.path(), "cyclic_meta.pth", &p.stop(), &[]);
     assert_refused(&z, None, &["0 unexpected", "missing"]);
@@ -266,7 +288,10 @@ fn pickle_budgets_stop_opcode_and_value_floods() {
     p.op(b"lq\x00");
     p.op(b"]");
     for _ in 0..100_000 {
-        p.global("builtins", "set").op(b"h\x00").op(&[0x85]).op(b"Ra");
+        p.global("builtins", "set")
+            .op(b"h\x00")
+            .op(&[0x85])
+            .op(b"Ra");
     }
     let z = zip_with_pickle(dir.path(), "copies.pth", &p.stop(), &[]);
     assert_refused(&z, None, &["stored values budget (500000)"]);
@@ -289,7 +314,11 @@ fn crc32(data: &[u8]) -> u32 {
     for &b in data {
         c ^= b as u32;
         for _ in 0..8 {
-            c = if c & 1 != 0 { (c >> 1) ^ 0xedb8_8320 } else { c >> 1 };
+            c = if c & 1 != 0 {
+                (c >> 1) ^ 0xedb8_8320
+            } else {
+                c >> 1
+            };
         }
     }
     !c
@@ -372,8 +401,8 @@ fn deflate_bomb(path: &Path, pkl: &[u8], inflated: &str, size: usize) {
     let mut z = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
     let stored =
         zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    let deflated = zip::write::FileOptions::default()
-        .compression_method(zip::CompressionMethod::Deflated);
+    let deflated =
+        zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Deflated);
     if !inflated.ends_with("data.pkl") {
         z.start_file("archive/data.pkl", stored).unwrap();
         z.write_all(pkl).unwrap();
@@ -411,7 +440,10 @@ fn zip_bombs_stop_at_the_budgets() {
     assert_refused(
         &p,
         None,
-        &["zip entry `archive/data/0` declares 1073741824 bytes", "materialised-bytes budget"],
+        &[
+            "zip entry `archive/data/0` declares 1073741824 bytes",
+            "materialised-bytes budget",
+        ],
     );
     // the same with the header lying (4 KiB declared): inflating stops just past 4 KiB
     let mut bytes = std::fs::read(&p).unwrap();
@@ -426,7 +458,11 @@ fn zip_bombs_stop_at_the_budgets() {
     // the pickle itself as the bomb
     let p = dir.path().join("bomb_pickle.pth");
     deflate_bomb(&p, &[], "archive/data.pkl", 512 << 20);
-    assert_refused(&p, None, &["zip entry `archive/data.pkl` declares 536870912 bytes"]);
+    assert_refused(
+        &p,
+        None,
+        &["zip entry `archive/data.pkl` declares 536870912 bytes"],
+    );
 }
 
 #[test]
@@ -447,7 +483,10 @@ fn a_header_declaring_4_gib_reserves_nothing() {
     assert_refused(
         &p,
         None,
-        &["zip entry `archive/data.pkl` declares 4294967280 bytes", "zip-entry budget"],
+        &[
+            "zip entry `archive/data.pkl` declares 4294967280 bytes",
+            "zip-entry budget",
+        ],
     );
     // declared just under the entry budget but above the materialised one
     patch_declared_size(&mut bytes, "archive/data.pkl", 1 << 30);
@@ -459,7 +498,11 @@ fn a_header_declaring_4_gib_reserves_nothing() {
     assert_refused(
         &p,
         None,
-        &[&format!("inflates to only {} bytes, its header declares {}", pkl.len(), pkl.len() + 1)],
+        &[&format!(
+            "inflates to only {} bytes, its header declares {}",
+            pkl.len(),
+            pkl.len() + 1
+        )],
     );
 }
 
@@ -484,7 +527,11 @@ fn overlapping_and_duplicate_zip_entries() {
     );
     let p = dir.path().join("overlap.pth");
     std::fs::write(&p, &bytes).unwrap();
-    assert_refused(&p, None, &["`archive/data/0`", "`archive/data/1`", "overlap"]);
+    assert_refused(
+        &p,
+        None,
+        &["`archive/data/0`", "`archive/data/1`", "overlap"],
+    );
     // the same name twice (two different entries)
     let bytes = raw_zip(
         &[
@@ -523,7 +570,10 @@ fn a_truncated_zip() {
         .collect();
     write_checkpoint(&good, &tensors, true);
     let bytes = std::fs::read(&good).unwrap();
-    for (i, cut) in [bytes.len() / 2, bytes.len() - 30, 100].into_iter().enumerate() {
+    for (i, cut) in [bytes.len() / 2, bytes.len() - 30, 100]
+        .into_iter()
+        .enumerate()
+    {
         let p = dir.path().join(format!("truncated{i}.pth"));
         std::fs::write(&p, &bytes[..cut]).unwrap();
         assert_refused(&p, None, &["truncated"]);
@@ -544,7 +594,10 @@ fn a_storage_shorter_than_its_view() {
     assert_refused(
         &z,
         None,
-        &["tensor `w`", "storage `archive/data/0` holds 40 bytes, the tensor needs 400"],
+        &[
+            "tensor `w`",
+            "storage `archive/data/0` holds 40 bytes, the tensor needs 400",
+        ],
     );
 }
 
@@ -563,7 +616,11 @@ fn a_big_endian_checkpoint() {
     z.start_file("archive/data/0", opts).unwrap();
     z.write_all(&[0u8; 8]).unwrap();
     z.finish().unwrap();
-    assert_refused(&p, None, &["`archive/byteorder` says \"big\"", "little-endian"]);
+    assert_refused(
+        &p,
+        None,
+        &["`archive/byteorder` says \"big\"", "little-endian"],
+    );
     let p = dir.path().join("big_endian_legacy.pth");
     std::fs::write(&p, legacy(false, &Pickle::new().op(b"}").stop())).unwrap();
     assert_refused(&p, None, &["saved big-endian"]);
@@ -608,7 +665,11 @@ fn many_keys_broadcasting_one_storage() {
         &pkl,
         &[("0".into(), vec![0u8; 16 << 10])],
     );
-    assert_refused(&z, None, &["needs 1048576 bytes", "materialised-bytes budget"]);
+    assert_refused(
+        &z,
+        None,
+        &["needs 1048576 bytes", "materialised-bytes budget"],
+    );
 }
 
 #[test]
@@ -623,11 +684,25 @@ fn huge_declared_shapes() {
     // 2^40 elements viewing one value
     let pkl = many_views_pickle(1, &[1 << 20, 1 << 20], &[0, 0]);
     let z = zip_with_pickle(dir.path(), "huge_shape.pth", &pkl, &storage);
-    assert_refused(&z, None, &["tensor `k0` (shape [1048576, 1048576]", "materialised-bytes budget"]);
+    assert_refused(
+        &z,
+        None,
+        &[
+            "tensor `k0` (shape [1048576, 1048576]",
+            "materialised-bytes budget",
+        ],
+    );
     // the same with honest strides: the storage is too short
     let pkl = many_views_pickle(1, &[1 << 20, 1 << 20], &[1 << 20, 1]);
     let z = zip_with_pickle(dir.path(), "huge_dense.pth", &pkl, &storage);
-    assert_refused(&z, None, &["tensor `k0`", "holds 16 bytes, the tensor needs 4398046511104"]);
+    assert_refused(
+        &z,
+        None,
+        &[
+            "tensor `k0`",
+            "holds 16 bytes, the tensor needs 4398046511104",
+        ],
+    );
     // 65 dimensions
     let pkl = many_views_pickle(1, &[1; 65], &[1; 65]);
     let z = zip_with_pickle(dir.path(), "rank65.pth", &pkl, &storage);
@@ -662,11 +737,27 @@ fn nan_and_inf_weights_are_refused_by_key() {
     let o = assert_refused(
         &z,
         Some(&contract),
-        &["1 tensor(s) hold NaN or infinite values", "b.bias: 2 of 3 value(s), the first at element 1 (NaN)"],
+        &[
+            "1 tensor(s) hold NaN or infinite values",
+            "b.bias: 2 of 3 value(s), the first at element 1 (NaN)",
+        ],
     );
-    assert!(!o.stderr.contains("a.weight") && !o.stderr.contains("c.bias"), "{}", o.stderr);
-    let z = zip_with_pickle(dir.path(), "neg_inf.pth", &pkl, &storages(&[1.0, 2.0, f32::NEG_INFINITY]));
-    assert_refused(&z, Some(&contract), &["b.bias: 1 of 3 value(s), the first at element 2 (-inf)"]);
+    assert!(
+        !o.stderr.contains("a.weight") && !o.stderr.contains("c.bias"),
+        "{}",
+        o.stderr
+    );
+    let z = zip_with_pickle(
+        dir.path(),
+        "neg_inf.pth",
+        &pkl,
+        &storages(&[1.0, 2.0, f32::NEG_INFINITY]),
+    );
+    assert_refused(
+        &z,
+        Some(&contract),
+        &["b.bias: 1 of 3 value(s), the first at element 2 (-inf)"],
+    );
     // and the finite file converts (the contract and layout are right)
     let z = zip_with_pickle(dir.path(), "finite.pth", &pkl, &storages(&[1.0, 2.0, 3.0]));
     let out = dir.path().join("finite.safetensors");
@@ -736,7 +827,11 @@ fn the_temporary_file_never_follows_a_planted_symlink() {
         let link = dir.path().join(format!(".out.safetensors.tmp-{pid}"));
         let _ = std::os::unix::fs::symlink(&victim, link);
     }
-    let o = run_converter(&src, Some(&write_tsv(dir.path(), "a.weight\t[2, 3]\n")), &out);
+    let o = run_converter(
+        &src,
+        Some(&write_tsv(dir.path(), "a.weight\t[2, 3]\n")),
+        &out,
+    );
     assert_eq!(o.code, Some(0), "{}", o.stderr);
     weights_convert::convert(&src, &c, &out).unwrap();
     assert_eq!(std::fs::read(&victim).unwrap(), b"precious");

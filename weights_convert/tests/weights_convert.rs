@@ -17,9 +17,7 @@ use weights_convert::{
 };
 
 fn fixture(name: &str) -> PathBuf {
-    testdata::package_dir()
-        .join("tests/fixtures")
-        .join(name)
+    testdata::package_dir().join("tests/fixtures").join(name)
 }
 
 fn tiny_contract() -> Contract {
@@ -404,7 +402,11 @@ fn round_trip_of_a_real_torch_zip_checkpoint() {
         let plain = dir.path().join("plain");
         std::fs::write(&plain, b"").unwrap();
         let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
-        assert_eq!(mode(&out), mode(&plain), "permissions of the written safetensors");
+        assert_eq!(
+            mode(&out),
+            mode(&plain),
+            "permissions of the written safetensors"
+        );
     }
     assert_eq!(summary.dropped.len(), 20);
 
