@@ -120,35 +120,74 @@ pub(crate) fn is_buffer(key: &str) -> bool {
 }
 
 /// The models hlcf converts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Model {
     /// mmdet3d `hv_pointpillars_secfpn_6x8_160e_kitti-3d-3class`.
     PointPillarsKitti3Class,
-    /// mmdet Faster R-CNN R101-FPN with 3 classes (Car, Pedestrian, Cyclist).
-    FasterRcnnR101Fpn3Class,
+    /// The HybridLateCascadeFusion release's Faster R-CNN R101-FPN (mmdet, Car / Pedestrian /
+    /// Cyclist): FOUR anchors per location (ratios 0.5, 1, 2, 3), so `rpn_head.rpn_cls` has 4
+    /// outputs and `rpn_head.rpn_reg` 16.
+    FasterRcnnR101FpnKitti3Class,
+    /// mmdet's stock Faster R-CNN R101-FPN with 3 classes: three anchors per location (ratios
+    /// 0.5, 1, 2), `rpn_cls` 3 outputs and `rpn_reg` 12. Otherwise the same keys and shapes as
+    /// [`Model::FasterRcnnR101FpnKitti3Class`].
+    FasterRcnnR101FpnKitti3ClassStock,
+    /// The HybridLateCascadeFusion release's frustum localizer: a PointNet++ (v2-style) Frustum
+    /// PointNet (segmentation, T-Net, box estimation).
+    FrustumPointNetRelease,
 }
 
 const POINTPILLARS_TSV: &str =
     include_str!("../contracts/mmdet3d_pointpillars_kitti3class_keys.tsv");
-const FASTER_RCNN_TSV: &str =
+const FASTER_RCNN_RELEASE_TSV: &str =
+    include_str!("../contracts/mmdet_faster_rcnn_r101_fpn_3class_release_keys.tsv");
+const FASTER_RCNN_STOCK_TSV: &str =
     include_str!("../contracts/mmdet_faster_rcnn_r101_fpn_3class_keys.tsv");
+const FRUSTUM_POINTNET_RELEASE_TSV: &str =
+    include_str!("../contracts/release_frustum_pointnet_keys.tsv");
 
 impl Model {
-    pub const ALL: [Model; 2] = [
+    /// Every model, in the order `--help` lists them.
+    pub const ALL: [Model; 4] = [
         Model::PointPillarsKitti3Class,
-        Model::FasterRcnnR101Fpn3Class,
+        Model::FasterRcnnR101FpnKitti3Class,
+        Model::FasterRcnnR101FpnKitti3ClassStock,
+        Model::FrustumPointNetRelease,
     ];
 
-    /// The `--model` name.
+    /// The stock 3-anchor Faster R-CNN under its former name.
+    #[allow(non_upper_case_globals)]
+    #[deprecated(
+        note = "renamed `Model::FasterRcnnR101FpnKitti3ClassStock` (mmdet's stock \
+                         3-anchor variant); the release's 4-anchor one is \
+                         `Model::FasterRcnnR101FpnKitti3Class`"
+    )]
+    pub const FasterRcnnR101Fpn3Class: Model = Model::FasterRcnnR101FpnKitti3ClassStock;
+
+    /// The `--model` name (also the `model` entry of the safetensors metadata).
     pub fn cli_name(self) -> &'static str {
         match self {
             Model::PointPillarsKitti3Class => "pointpillars-kitti-3class",
-            Model::FasterRcnnR101Fpn3Class => "faster-rcnn-r101-fpn-3class",
+            Model::FasterRcnnR101FpnKitti3Class => "faster-rcnn-r101-fpn-kitti3class",
+            Model::FasterRcnnR101FpnKitti3ClassStock => "faster-rcnn-r101-fpn-kitti3class-stock",
+            Model::FrustumPointNetRelease => "frustum-pointnet-release",
         }
     }
 
+    /// Former `--model` names still accepted for this model.
+    pub fn aliases(self) -> &'static [&'static str] {
+        match self {
+            // the name of the stock variant before the release's variant was added
+            Model::FasterRcnnR101FpnKitti3ClassStock => &["faster-rcnn-r101-fpn-3class"],
+            _ => &[],
+        }
+    }
+
+    /// The model of a `--model` name or alias.
     pub fn from_cli_name(name: &str) -> Option<Model> {
-        Model::ALL.into_iter().find(|m| m.cli_name() == name)
+        Model::ALL
+            .into_iter()
+            .find(|m| m.cli_name() == name || m.aliases().contains(&name))
     }
 
     pub fn description(self) -> &'static str {
@@ -156,21 +195,58 @@ impl Model {
             Model::PointPillarsKitti3Class => {
                 "mmdet3d PointPillars (hv_pointpillars_secfpn_6x8_160e_kitti-3d-3class)"
             }
-            Model::FasterRcnnR101Fpn3Class => "mmdet Faster R-CNN R101-FPN (3 classes)",
+            Model::FasterRcnnR101FpnKitti3Class => {
+                "Faster R-CNN R101-FPN of the HybridLateCascadeFusion release (mmdet, KITTI 3 \
+                 classes, 4 anchors per location: ratios 0.5, 1, 2, 3)"
+            }
+            Model::FasterRcnnR101FpnKitti3ClassStock => {
+                "mmdet Faster R-CNN R101-FPN, stock 3 anchors per location (ratios 0.5, 1, 2; \
+                 KITTI 3 classes)"
+            }
+            Model::FrustumPointNetRelease => {
+                "Frustum PointNet localizer of the HybridLateCascadeFusion release (PointNet++ \
+                 v2-style: segmentation, T-Net, box estimation)"
+            }
+        }
+    }
+
+    fn tsv(self) -> &'static str {
+        match self {
+            Model::PointPillarsKitti3Class => POINTPILLARS_TSV,
+            Model::FasterRcnnR101FpnKitti3Class => FASTER_RCNN_RELEASE_TSV,
+            Model::FasterRcnnR101FpnKitti3ClassStock => FASTER_RCNN_STOCK_TSV,
+            Model::FrustumPointNetRelease => FRUSTUM_POINTNET_RELEASE_TSV,
         }
     }
 
     /// The built-in contract (embedded key list).
     pub fn contract(self) -> Contract {
-        let tsv = match self {
-            Model::PointPillarsKitti3Class => POINTPILLARS_TSV,
-            Model::FasterRcnnR101Fpn3Class => FASTER_RCNN_TSV,
-        };
-        Contract::parse(self.cli_name(), self.description(), tsv).expect("embedded contract parses")
+        builtin_contracts()[self.index()].clone()
+    }
+
+    fn index(self) -> usize {
+        Model::ALL
+            .iter()
+            .position(|m| *m == self)
+            .expect("every model is in Model::ALL")
     }
 
     /// The same model with shapes from a file (e.g. a tiny-channel test variant).
     pub fn contract_from_file(self, path: impl AsRef<Path>) -> Result<Contract> {
         Contract::from_file(path, self.cli_name(), self.description())
     }
+}
+
+/// The built-in contracts, in [`Model::ALL`]'s order, parsed once.
+pub fn builtin_contracts() -> &'static [Contract] {
+    static PARSED: std::sync::OnceLock<Vec<Contract>> = std::sync::OnceLock::new();
+    PARSED.get_or_init(|| {
+        Model::ALL
+            .iter()
+            .map(|m| {
+                Contract::parse(m.cli_name(), m.description(), m.tsv())
+                    .expect("embedded contract parses")
+            })
+            .collect()
+    })
 }

@@ -4,7 +4,7 @@ use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
-use crate::contract::{is_buffer, Contract, Model};
+use crate::contract::{builtin_contracts, is_buffer, Contract};
 use crate::reader::{read_checkpoint_with, Checkpoint, ReadOptions, Tensor, TensorData};
 use crate::{Error, Result};
 
@@ -35,8 +35,13 @@ pub struct MismatchReport {
     pub source: PathBuf,
     /// The contract's model.
     pub expected_model: String,
-    /// "this looks like <other model> (keys ...), not <expected>" when the keys fit another model.
+    /// "this looks like <other model> (keys ...), not <expected>" when the keys fit another model
+    /// (or its shapes fit another variant of the same keys), "this looks like none of the known
+    /// models" when the keys fit no model.
     pub looks_like: Option<String>,
+    /// The names ([`Contract::name`], the `--model` names for the built-in ones) of the models
+    /// `looks_like` names: one, or several the checkpoint fits equally well; empty if none.
+    pub looks_like_models: Vec<String>,
     /// Contract keys absent from the checkpoint, with their expected shapes.
     pub missing: Vec<(String, Vec<usize>)>,
     /// Checkpoint keys the contract does not have, with their shapes.
@@ -102,17 +107,6 @@ fn normalised_names(ckpt: &Checkpoint) -> Vec<(String, &Tensor)> {
         .collect()
 }
 
-/// Jaccard similarity of two key sets.
-fn similarity(a: &HashSet<&str>, b: &HashSet<&str>) -> f64 {
-    let inter = a.intersection(b).count();
-    let union = a.len() + b.len() - inter;
-    if union == 0 {
-        0.0
-    } else {
-        inter as f64 / union as f64
-    }
-}
-
 /// Distinct two-segment key groups, in order ("backbone.layer1", "rpn_head.rpn_conv", ...).
 fn key_groups(names: &[String], n: usize) -> String {
     let mut groups: Vec<String> = Vec::new();
@@ -166,8 +160,20 @@ impl std::fmt::Display for NonFinite {
 
 /// Checks every key and shape of `ckpt` against `contract`, then that every floating-point
 /// tensor to write is finite; on success, the tensors to write under their output names, in
-/// contract order.
+/// contract order. A refusal names the built-in model the checkpoint fits instead, if one does
+/// ([`MismatchReport::looks_like`]).
 pub fn check<'a>(ckpt: &'a Checkpoint, contract: &Contract) -> Result<Vec<MappedTensor<'a>>> {
+    check_among(ckpt, contract, builtin_contracts())
+}
+
+/// [`check`], with the models a refused checkpoint is compared with given as `known` instead of
+/// the built-in ones (e.g. shape-reduced variants of them). A `known` contract with the name of
+/// `contract` is skipped.
+pub fn check_among<'a>(
+    ckpt: &'a Checkpoint,
+    contract: &Contract,
+    known: &[Contract],
+) -> Result<Vec<MappedTensor<'a>>> {
     let names = normalised_names(ckpt);
     let by_name: HashMap<&str, &Tensor> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
     let mut report = MismatchReport {
@@ -224,40 +230,160 @@ pub fn check<'a>(ckpt: &'a Checkpoint, contract: &Contract) -> Result<Vec<Mapped
         }
         return Ok(out);
     }
-    // Which model do these keys belong to?
-    let ck: HashSet<&str> = names.iter().map(|(n, _)| n.as_str()).collect();
-    let own_sim = similarity(&ck, &contract_keys);
-    let mut best: Option<(f64, Model)> = None;
-    for m in Model::ALL {
-        let c = m.contract();
-        if c.name == contract.name {
-            continue;
-        }
-        let keys: HashSet<&str> = c.entries.iter().map(|e| e.key.as_str()).collect();
-        let s = similarity(&ck, &keys);
-        // clearly another model: most of its keys, and clearly more than the requested one's
-        if s >= 0.5 && s >= own_sim + 0.25 && best.is_none_or(|(b, _)| s > b) {
-            best = Some((s, m));
+    let (looks_like, models) = identify(&names, contract, known);
+    report.looks_like = looks_like;
+    report.looks_like_models = models;
+    Err(Error::Mismatch(Box::new(report)))
+}
+
+/// How well a checkpoint's keys and shapes fit one contract.
+struct Fit<'c> {
+    contract: &'c Contract,
+    /// Jaccard similarity of the two key sets.
+    keys: f64,
+    /// How many of the contract's keys the checkpoint has with the contract's shape.
+    shapes: usize,
+}
+
+fn fit<'c>(ck: &HashMap<&str, &[usize]>, contract: &'c Contract) -> Fit<'c> {
+    let mut common = 0usize;
+    let mut shapes = 0usize;
+    for e in &contract.entries {
+        if let Some(s) = ck.get(e.key.as_str()) {
+            common += 1;
+            shapes += usize::from(*s == e.shape.as_slice());
         }
     }
+    let union = ck.len() + contract.entries.len() - common;
+    Fit {
+        contract,
+        keys: if union == 0 {
+            0.0
+        } else {
+            common as f64 / union as f64
+        },
+        shapes,
+    }
+}
+
+/// The candidates that fit best by `rank` (all of them when several tie).
+fn best<'f, 'c, K: PartialOrd + Copy>(
+    candidates: &[&'f Fit<'c>],
+    rank: impl Fn(&Fit<'c>) -> K,
+) -> Vec<&'f Fit<'c>> {
+    let mut top: Vec<&'f Fit<'c>> = Vec::new();
+    for &f in candidates {
+        match top.first().map(|t| rank(f).partial_cmp(&rank(t))) {
+            None => top.push(f),
+            Some(Some(std::cmp::Ordering::Greater)) => top = vec![f],
+            Some(Some(std::cmp::Ordering::Equal)) => top.push(f),
+            _ => {}
+        }
+    }
+    top
+}
+
+fn joined(fits: &[&Fit<'_>], part: impl Fn(&Contract) -> String) -> String {
+    let parts: Vec<String> = fits.iter().map(|f| part(f.contract)).collect();
+    parts.join(" or ")
+}
+
+/// Which model a refused checkpoint belongs to, among `known`: the line for
+/// [`MismatchReport::looks_like`] and the models it names.
+///
+/// - Another network: a model with most of the checkpoint's keys (Jaccard >= 0.5) and clearly
+///   more than the requested one (by 0.25); ties go to the one whose shapes fit more keys.
+/// - Another variant of the same network: a model whose keys fit at least as well as the
+///   requested one's and whose shapes fit more keys (the release's 4-anchor Faster R-CNN given
+///   with the stock 3-anchor contract: 654 against 650).
+/// - Neither, and under half the requested model's keys: none of the known models.
+fn identify(
+    names: &[(String, &Tensor)],
+    contract: &Contract,
+    known: &[Contract],
+) -> (Option<String>, Vec<String>) {
+    let ck: HashMap<&str, &[usize]> = names
+        .iter()
+        .map(|(n, t)| (n.as_str(), t.shape.as_slice()))
+        .collect();
+    let own = fit(&ck, contract);
+    let others: Vec<Fit<'_>> = known
+        .iter()
+        .filter(|c| c.name != contract.name)
+        .map(|c| fit(&ck, c))
+        .collect();
     let ck_names: Vec<String> = names.iter().map(|(n, _)| n.clone()).collect();
-    report.looks_like = match best {
-        Some((s, m)) => Some(format!(
-            "this looks like {} (keys {}; {:.0}% of its keys match), not {}: wrong checkpoint for \
-             this model?",
-            m.description(),
+    let model_names = |fits: &[&Fit<'_>]| -> Vec<String> {
+        fits.iter().map(|f| f.contract.name.clone()).collect()
+    };
+
+    let by_keys: Vec<&Fit<'_>> = others
+        .iter()
+        .filter(|f| f.keys >= 0.5 && f.keys >= own.keys + 0.25)
+        .collect();
+    let top = best(&by_keys, |f| (f.keys, f.shapes));
+    if !top.is_empty() {
+        let line = format!(
+            "this looks like {} (keys {}; {:.0}% of its keys match), not {}: wrong checkpoint \
+             for this model? (--model {})",
+            joined(&top, |c| c.description.clone()),
             key_groups(&ck_names, 6),
-            100.0 * s,
-            contract.description
-        )),
-        None if own_sim < 0.5 => Some(format!(
+            100.0 * top[0].keys,
+            contract.description,
+            joined(&top, |c| c.name.clone()),
+        );
+        return (Some(line), model_names(&top));
+    }
+
+    let by_shapes: Vec<&Fit<'_>> = others
+        .iter()
+        .filter(|f| f.keys >= 0.5 && f.keys >= own.keys && f.shapes > own.shapes)
+        .collect();
+    let top = best(&by_shapes, |f| (f.shapes, f.keys));
+    if !top.is_empty() {
+        // keys whose checkpoint shape is the candidate's and not the requested model's
+        let wanted: HashMap<&str, &[usize]> = contract
+            .entries
+            .iter()
+            .map(|e| (e.key.as_str(), e.shape.as_slice()))
+            .collect();
+        let examples: Vec<String> = top[0]
+            .contract
+            .entries
+            .iter()
+            .filter_map(|e| {
+                let found = *ck.get(e.key.as_str())?;
+                let own_shape = *wanted.get(e.key.as_str())?;
+                (found == e.shape.as_slice() && found != own_shape)
+                    .then(|| format!("{} is {}, not {}", e.key, dims(found), dims(own_shape)))
+            })
+            .take(2)
+            .collect();
+        let line = format!(
+            "this looks like {}, not {}: its shapes fit {} of that model's {} keys, against {} of \
+             this one's {}{}{}: a checkpoint of the other variant? (--model {})",
+            joined(&top, |c| c.description.clone()),
+            contract.description,
+            top[0].shapes,
+            top[0].contract.entries.len(),
+            own.shapes,
+            contract.entries.len(),
+            if examples.is_empty() { "" } else { "; " },
+            examples.join("; "),
+            joined(&top, |c| c.name.clone()),
+        );
+        return (Some(line), model_names(&top));
+    }
+
+    if own.keys < 0.5 {
+        let line = format!(
             "this looks like none of the known models (keys {}), not {}",
             key_groups(&ck_names, 6),
             contract.description
-        )),
-        None => None,
-    };
-    Err(Error::Mismatch(Box::new(report)))
+        );
+        return (Some(line), Vec::new());
+    }
+    (None, Vec::new())
 }
 
 /// What [`convert`] (or [`convert_to_bytes`]) did.

@@ -5,9 +5,11 @@
 //!   with an allow-list pickle decoder ([`pickle`]) that never executes pickled code and refuses
 //!   every unknown global by name. It unwraps mmdet/mmdet3d's `{"meta", "state_dict", ...}` (or takes
 //!   a bare state_dict) and materialises every tensor (storage offsets, strides, f16/bf16/f64 -> f32).
-//! - [`Contract`] is the list of expected keys and shapes (built-in for the two models, or a TSV
+//! - [`Contract`] is the list of expected keys and shapes (built-in for each [`Model`], or a TSV
 //!   file); [`check`] compares a checkpoint with it and lists *all* missing, unexpected and
-//!   mis-shaped keys, and names the model the checkpoint looks like when it is the wrong one.
+//!   mis-shaped keys, and names the model the checkpoint looks like when it is the wrong one: by
+//!   its keys (another network), or by its shapes where two variants share every key (the
+//!   release's 4-anchor Faster R-CNN and mmdet's stock 3-anchor one).
 //! - [`convert`] writes the checked tensors as safetensors (atomically, through a temporary file
 //!   created exclusively under a random name beside the output) with provenance metadata;
 //!   [`convert_to_bytes`] makes the same safetensors bytes in memory, with the same checks, for
@@ -36,10 +38,10 @@ mod convert;
 pub mod pickle;
 mod reader;
 
-pub use contract::{Contract, ContractEntry, Model};
+pub use contract::{builtin_contracts, Contract, ContractEntry, Model};
 pub use convert::{
-    check, convert, convert_to_bytes, convert_to_bytes_with, convert_with, MappedTensor,
-    MismatchReport, NonFinite, Summary, KEY_RULES,
+    check, check_among, convert, convert_to_bytes, convert_to_bytes_with, convert_with,
+    MappedTensor, MismatchReport, NonFinite, Summary, KEY_RULES,
 };
 pub use pickle::TorchDtype;
 pub use reader::{

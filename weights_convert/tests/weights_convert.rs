@@ -249,7 +249,7 @@ fn builtin_contracts_are_the_reference_lists() {
             .shape,
         vec![64, 10]
     );
-    let fr = Model::FasterRcnnR101Fpn3Class.contract();
+    let fr = Model::FasterRcnnR101FpnKitti3ClassStock.contract();
     assert_eq!(fr.num_tensors(), 654);
     assert_eq!(
         fr.get("backbone.conv1.weight").unwrap().shape,
@@ -282,8 +282,20 @@ fn names_the_model_of_a_wrong_checkpoint() {
         panic!("{err}")
     };
     let looks = r.looks_like.as_deref().unwrap();
+    // every tensor crafted as [1]: nothing tells the 4-anchor release from the 3-anchor stock
+    // variant (same keys), so both are named
+    assert_eq!(
+        r.looks_like_models,
+        [
+            "faster-rcnn-r101-fpn-kitti3class",
+            "faster-rcnn-r101-fpn-kitti3class-stock"
+        ],
+        "{looks}"
+    );
     assert!(
-        looks.starts_with("this looks like mmdet Faster R-CNN R101-FPN"),
+        looks.starts_with(
+            "this looks like Faster R-CNN R101-FPN of the HybridLateCascadeFusion release"
+        ) && looks.contains(" or mmdet Faster R-CNN R101-FPN, stock 3 anchors"),
         "{looks}"
     );
     assert!(
@@ -296,7 +308,7 @@ fn names_the_model_of_a_wrong_checkpoint() {
     // The right contract accepts the keys and lists every mis-shaped one.
     let err = check(
         &read_checkpoint(&path).unwrap(),
-        &Model::FasterRcnnR101Fpn3Class.contract(),
+        &Model::FasterRcnnR101FpnKitti3ClassStock.contract(),
     )
     .unwrap_err();
     let Error::Mismatch(r) = &err else {
