@@ -33,6 +33,7 @@ pub fn run(args: Args) -> Result<()> {
     if !lidar.is_dir() || !rgb.is_dir() {
         anyhow::bail!("{}: no detections/hxb_car_3d and detections/cascade_rcnn_car_2d (the shipped sample has them)", args.data.display());
     }
+    kitti::guard_output_dir(&args.out, Some(&args.data), &[&dets]).context("--out")?;
     let fused = args.out.join("fused");
     std::fs::create_dir_all(&fused).with_context(|| format!("creating {}", fused.display()))?;
     let split = args.data.join("ImageSets/sample.txt");

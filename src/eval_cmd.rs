@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use kitti::eval::{self, EvalFrame, EvalOptions};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(clap::Args)]
@@ -23,9 +23,14 @@ pub struct Args {
     /// usable detection is not evaluated (as the devkit).
     #[arg(long, value_delimiter = ',', default_value = "Car,Pedestrian,Cyclist")]
     classes: Vec<String>,
-    /// Write the rows as JSON records to this file (atomically).
+    /// Write the rows as JSON records to this file (atomically). Refused inside --gt or --pred,
+    /// or over the --split / --expect file.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Fail instead of warning when more than half of the frames have no result file in --pred
+    /// (an empty or mismatched folder would score AP 0).
+    #[arg(long)]
+    strict: bool,
     /// Result files may lack the score column; scores are then ignored (all detections rank equally).
     #[arg(long)]
     no_score: bool,
@@ -59,11 +64,33 @@ fn parse_classes(names: &[String]) -> Result<Vec<geometry::Class>> {
 
 pub fn run(args: Args) -> Result<()> {
     let opts = EvalOptions { classes: parse_classes(&args.classes)?, ..EvalOptions::default() };
+    if let Some(json) = &args.json {
+        let inputs: Vec<&Path> = [Some(args.gt.as_path()), Some(args.pred.as_path()), args.split.as_deref(), args.expect.as_deref()]
+            .into_iter()
+            .flatten()
+            .collect();
+        kitti::guard_output_file(json, None, &inputs)?;
+    }
     let t0 = Instant::now();
-    let frames = eval::load_frames(&args.gt, &args.pred, args.split.as_deref(), args.no_score)?;
+    let (frames, missing) = eval::load_frames_and_missing(&args.gt, &args.pred, args.split.as_deref(), args.no_score)?;
     let load_s = t0.elapsed().as_secs_f64();
     if frames.is_empty() {
         bail!("no frames to evaluate in {}", args.gt.display());
+    }
+    // Most frames without a result file: most likely the wrong folder, not a detector that saw
+    // nothing.
+    if 2 * missing.len() > frames.len() {
+        let msg = format!(
+            "{} of {} frames have no result file in {} (e.g. {}); they count as frames without detections",
+            missing.len(),
+            frames.len(),
+            args.pred.display(),
+            args.pred.join(format!("{}.txt", missing[0])).display()
+        );
+        if args.strict {
+            bail!("{msg} (--strict)");
+        }
+        eprintln!("warning: {msg}");
     }
     let n_det: usize = frames.iter().map(|f| f.det.len()).sum();
     let n_gt: usize = frames.iter().map(|f| f.gt.len()).sum();

@@ -283,15 +283,12 @@ pub fn run(args: Args) -> Result<()> {
     if !args.lidar.is_dir() {
         bail!("{}: --lidar must be a folder of <id>.txt result files", args.lidar.display());
     }
-    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    };
-    for input in [Some(&args.lidar), Some(&args.rgb_left), args.rgb_right.as_ref()].into_iter().flatten() {
-        if same(input, &args.out) {
-            bail!("--out {} is an input folder: refusing to overwrite inputs", args.out.display());
-        }
-    }
+    // Not into the dataset's folders, nor over, inside or around an input.
+    let inputs: Vec<&Path> = [Some(args.lidar.as_path()), Some(args.rgb_left.as_path()), args.rgb_right.as_deref()]
+        .into_iter()
+        .flatten()
+        .collect();
+    kitti::guard_output_dir(&args.out, Some(&args.data), &inputs).context("--out")?;
     let left = Rgb::open(&args.rgb_left)?;
     let right = args.rgb_right.as_deref().map(Rgb::open).transpose()?;
     let ids = match &args.split {

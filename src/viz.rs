@@ -48,6 +48,8 @@ struct Source {
 
 pub fn run(args: Args) -> Result<()> {
     let root = KittiRoot::new(&args.data)?;
+    let inputs: Vec<&std::path::Path> = args.dets.iter().map(|d| d.as_path()).collect();
+    kitti::guard_output_file(&args.out, Some(&args.data), &inputs).context("--out")?;
     let id = crate::info_cmd::normalise_id(&args.frame)?;
     let frame = root.frame(&id)?;
     let calib = &frame.calib;

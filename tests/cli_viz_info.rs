@@ -88,3 +88,19 @@ fn viz_reports_an_unreadable_detection_file() {
     assert!(e.contains("000107.txt:1:") && e.contains("z: 'x' is not a number"), "{e}");
     assert!(!png.exists(), "nothing is written on error");
 }
+
+#[test]
+fn viz_never_writes_into_the_dataset_or_the_inputs() {
+    let image = testdata::sample_root().join("training/image_2/000107.png");
+    let before = std::fs::read(&image).unwrap();
+    for (out, what) in [
+        ("data/sample/training/image_2/000107.png", "refusing to write into the dataset"),
+        ("data/sample/detections/hxb_car_3d/000107.png", "is inside the input"),
+    ] {
+        let o = hlcf(&["viz", "--data", "data/sample", "--frame", "107", "--dets", "data/sample/detections/hxb_car_3d", "--out", out]);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains("--out") && e.contains(what), "{out}: {e}");
+    }
+    assert_eq!(std::fs::read(&image).unwrap(), before);
+    assert!(!testdata::sample_root().join("detections/hxb_car_3d/000107.png").exists());
+}

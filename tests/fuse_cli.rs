@@ -163,3 +163,28 @@ fn configuration_file_set_and_errors() {
     let o = run(&a);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("refusing"));
 }
+
+#[test]
+fn output_never_goes_into_the_dataset_or_around_the_inputs() {
+    let s = setup();
+    let calib_before = std::fs::read(s.root.join("kitti/training/calib/000001.txt")).unwrap();
+    for (out, what) in [
+        ("kitti/training/calib", "refusing to write into the dataset"),
+        ("kitti/training/label_2", "refusing to write into the dataset"),
+        ("kitti", "is the dataset root"),
+        ("lidar/fused", "is inside the input"),
+        ("", "contains the input"),
+    ] {
+        let target = s.p(out);
+        let o = run(&base(&s, &target));
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains("--out") && e.contains(what), "{out}: {e}");
+    }
+    // Nothing was written or created.
+    assert_eq!(std::fs::read(s.root.join("kitti/training/calib/000001.txt")).unwrap(), calib_before);
+    assert!(!s.root.join("kitti/training/label_2").exists() && !s.root.join("lidar/fused").exists());
+    assert!(!s.root.join("summary.json").exists());
+    // Beside the dataset's folders, under its root: allowed.
+    let o = run(&base(&s, &s.p("kitti/results")));
+    assert!(s.root.join("kitti/results/summary.json").is_file(), "{}", String::from_utf8_lossy(&o.stderr));
+}
