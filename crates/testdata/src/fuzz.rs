@@ -345,7 +345,7 @@ fn mutate_records(rng: &mut StdRng, b: &mut Vec<u8>, seeds: &[Vec<u8>]) {
     let len = b.len();
     match rng.random_range(0..8) {
         // An aligned value set to a special float (or a signalling NaN bit pattern).
-        0 | 1 | 2 if len >= 4 => {
+        0..=2 if len >= 4 => {
             let i = rng.random_range(0..len / 4) * 4;
             let v = if rng.random_bool(0.1) { f32::from_bits(0x7f80_0001) } else { SPECIAL_F32[rng.random_range(0..SPECIAL_F32.len())] };
             b[i..i + 4].copy_from_slice(&v.to_le_bytes());
