@@ -22,7 +22,7 @@
 use anyhow::{bail, Context, Result};
 use fusion::config::{FusionConfig, ScoreMap};
 use fusion::localizer::GeometricBaseline;
-use fusion::pipeline::{fuse_frame, FrameInput, FrameStats, Origin};
+use fusion::pipeline::{fuse_frame, fuse_frame_scored, FrameInput, FrameStats, Origin};
 use geometry::{Calib, Det2d, Det3d, ImageSize, View};
 use indicatif::{ProgressBar, ProgressStyle};
 use kitti::{KittiRoot, Object, ScoreColumn};
@@ -81,6 +81,14 @@ pub struct Args {
     /// results are identical.
     #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
     device: crate::device::DeviceChoice,
+    /// A score model from `hlcf fuse-fit`: it replaces the rule-based score of the LiDAR boxes
+    /// (matching, recovery and labels unchanged). Refused under other fusion settings and for
+    /// frames it was fitted on.
+    #[arg(long)]
+    score_model: Option<PathBuf>,
+    /// Fuse frames the score model was fitted on anyway (its scores there are optimistic).
+    #[arg(long, requires = "score_model")]
+    allow_fit_frames: bool,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -91,13 +99,13 @@ enum BboxOut {
 }
 
 /// 2D detections of one view: a folder of per-frame files, or all frames read from one file.
-enum Rgb {
+pub(crate) enum Rgb {
     Dir(PathBuf),
     Lines(BTreeMap<String, Vec<Det2d>>),
 }
 
 impl Rgb {
-    fn open(path: &Path) -> Result<Rgb> {
+    pub(crate) fn open(path: &Path) -> Result<Rgb> {
         if path.is_dir() {
             Ok(Rgb::Dir(path.to_path_buf()))
         } else if path.is_file() {
@@ -108,7 +116,7 @@ impl Rgb {
     }
 
     /// The frame's detections, `None` when the input has none for it.
-    fn frame(&self, id: &str) -> Result<Option<Vec<Det2d>>> {
+    pub(crate) fn frame(&self, id: &str) -> Result<Option<Vec<Det2d>>> {
         match self {
             Rgb::Lines(m) => Ok(m.get(id).cloned()),
             Rgb::Dir(d) => {
@@ -142,7 +150,7 @@ fn txt_ids(dir: &Path) -> Result<BTreeSet<String>> {
 const SIZE_BY_FOCAL: [(f64, u32, u32); 4] =
     [(721.5377, 1242, 375), (707.0493, 1224, 370), (718.3351, 1238, 374), (718.856, 1241, 376)];
 
-fn size_from_focal(calib: &Calib) -> Option<ImageSize> {
+pub(crate) fn size_from_focal(calib: &Calib) -> Option<ImageSize> {
     let f = calib.p_of(View::Left)[(0, 0)];
     SIZE_BY_FOCAL.iter().find(|(ff, _, _)| (f - ff).abs() < 1e-3).map(|&(_, w, h)| ImageSize::new(w, h))
 }
@@ -168,6 +176,7 @@ struct Ctx<'a> {
     cfg: &'a FusionConfig,
     left: &'a Rgb,
     right: Option<&'a Rgb>,
+    model: Option<&'a fusion::score_model::ScoreModel>,
 }
 
 fn load(ctx: &Ctx, id: &str) -> Result<Loaded> {
@@ -207,7 +216,11 @@ fn load(ctx: &Ctx, id: &str) -> Result<Loaded> {
         None => None,
     };
     let velo = root.path("velodyne", id, "bin");
-    let points = if ctx.cfg.modules.recovery && ctx.right.is_some() && velo.exists() {
+    let model_points = ctx.model.is_some_and(|m| m.uses_points());
+    if model_points && !velo.exists() {
+        bail!("{}: missing, and the score model counts the points inside the boxes", velo.display());
+    }
+    let points = if (ctx.cfg.modules.recovery && ctx.right.is_some() || model_points) && velo.exists() {
         let p = root.points(id)?;
         let p = kitti::range_filter(&p, &kitti::POINT_CLOUD_RANGE);
         Some(kitti::fov_filter(&p, &calib, left_size))
@@ -218,7 +231,7 @@ fn load(ctx: &Ctx, id: &str) -> Result<Loaded> {
 }
 
 /// Fill `score_min` / `score_max` of `min_max` score maps from the whole set.
-fn fill_min_max(cfg: &mut FusionConfig, ctx_ids: &[String], args: &Args, left: &Rgb, right: Option<&Rgb>) -> Result<Vec<String>> {
+pub(crate) fn fill_min_max(cfg: &mut FusionConfig, ctx_ids: &[String], lidar_dir: &Path, left: &Rgb, right: Option<&Rgb>) -> Result<Vec<String>> {
     let mut notes = Vec::new();
     let range = |v: &mut dyn Iterator<Item = f64>| -> Option<(f64, f64)> {
         v.fold(None, |acc, s| match acc {
@@ -229,7 +242,7 @@ fn fill_min_max(cfg: &mut FusionConfig, ctx_ids: &[String], args: &Args, left: &
     if cfg.lidar.score_map == ScoreMap::MinMax && (cfg.lidar.score_min.is_none() || cfg.lidar.score_max.is_none()) {
         let mut scores = Vec::new();
         for id in ctx_ids {
-            let p = args.lidar.join(format!("{id}.txt"));
+            let p = lidar_dir.join(format!("{id}.txt"));
             if p.exists() {
                 // Malformed files fail their frame later; here they only do not count.
                 if let Ok(objs) = kitti::read_objects(&p, ScoreColumn::Required) {
@@ -295,6 +308,10 @@ pub fn run(args: Args) -> Result<()> {
         Some(s) => kitti::read_split(s)?,
         None => root.frame_ids()?,
     };
+    let model = match &args.score_model {
+        Some(p) => Some(crate::fuse_fit_cmd::open_model(p, &mut cfg, &ids, args.allow_fit_frames)?),
+        None => None,
+    };
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
 
     // Ids of the inputs that are not in the split.
@@ -304,11 +321,11 @@ pub fn run(args: Args) -> Result<()> {
     let ignored_left = outside(left.ids()?);
     let ignored_right = right.as_ref().map(|r| r.ids()).transpose()?.map_or(0, outside);
 
-    let mut notices = fill_min_max(&mut cfg, &ids, &args, &left, right.as_ref())?;
+    let mut notices = fill_min_max(&mut cfg, &ids, &args.lidar, &left, right.as_ref())?;
     for n in &notices {
         eprintln!("notice: {n}");
     }
-    let ctx = Ctx { root: &root, args: &args, cfg: &cfg, left: &left, right: right.as_ref() };
+    let ctx = Ctx { root: &root, args: &args, cfg: &cfg, left: &left, right: right.as_ref(), model: model.as_ref() };
     // The kernels only run for recovery; don't open a GPU for frames that cannot recover.
     let recovers = args.rgb_right.is_some() && cfg.modules.recovery;
     let ops = crate::device::point_ops(if recovers { args.device } else { crate::device::DeviceChoice::Cpu })?;
@@ -352,7 +369,10 @@ pub fn run(args: Args) -> Result<()> {
                 right: ctx.right.map(|_| fr.right.as_deref().unwrap_or(&[])),
                 points: fr.points.as_deref(),
             };
-            let out = fuse_frame(&input, &cfg, ops.as_ref(), &loc);
+            let out = match ctx.model {
+                Some(m) => fuse_frame_scored(&input, &cfg, m, ops.as_ref(), &loc),
+                None => fuse_frame(&input, &cfg, ops.as_ref(), &loc),
+            };
             let objects: Vec<Object> = out
                 .dets
                 .iter()
@@ -409,6 +429,7 @@ pub fn run(args: Args) -> Result<()> {
         "total": total,
         "notices": notices,
         "config": cfg.to_toml_string(),
+        "score_model": args.score_model.as_ref().map(|p| p.display().to_string()),
         "per_frame": per_frame,
     });
     let summary_path = args.out.join("summary.json");

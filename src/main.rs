@@ -6,6 +6,7 @@ mod demo_cmd;
 mod device;
 mod eval_cmd;
 mod fuse_cmd;
+mod fuse_fit_cmd;
 mod info_cmd;
 mod lidar_cmd;
 mod viz;
@@ -31,6 +32,8 @@ enum Command {
     Eval(eval_cmd::Args),
     /// Fuse any LiDAR detector's 3D boxes with any RGB detector's 2D boxes.
     Fuse(fuse_cmd::Args),
+    /// Fit a score fusion on a labelled split, for `hlcf fuse --score-model`.
+    FuseFit(fuse_fit_cmd::Args),
 }
 
 fn main() {
@@ -48,6 +51,7 @@ fn main() {
         Command::Lidar(a) => lidar_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Fuse(a) => fuse_cmd::run(a),
+        Command::FuseFit(a) => fuse_fit_cmd::run(a),
     };
     if let Err(e) = res {
         eprintln!("error: {e:#}");
