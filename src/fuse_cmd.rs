@@ -426,6 +426,7 @@ pub fn run(args: Args) -> Result<()> {
         "missing_in_input": { "lidar": miss_lidar, "rgb_left": miss_left, "rgb_right": miss_right },
         "ignored_ids_not_in_split": { "lidar": ignored_lidar, "rgb_left": ignored_left, "rgb_right": ignored_right },
         "recovery_frames": recovery_runs,
+        "point_kernel_cpu_fallbacks": ops.fallbacks(),
         "total": total,
         "notices": notices,
         "config": cfg.to_toml_string(),

@@ -51,6 +51,12 @@ pub trait PointOps {
     /// For each box, how many points it contains; for each point, the index of the first box that
     /// contains it, or -1.
     fn points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> (Vec<u32>, Vec<i32>);
+
+    /// How many calls were answered by a fallback instead of this implementation (a GPU one
+    /// that fell back to the CPU twin); 0 for implementations that cannot fall back.
+    fn fallbacks(&self) -> u64 {
+        0
+    }
 }
 
 /// The two LiDAR-to-image matrices (left = P2, right = P3), row-major, rounded to f32.

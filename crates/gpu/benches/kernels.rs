@@ -63,14 +63,14 @@ fn main() {
     println!("{} real frames, {pts} points per frame on average (the whole sweep), GT boxes", frames.len());
     // Warm-up: shader compilation and buffer allocation are not per-frame costs.
     for f in &frames {
-        gpu.frustum_crop(&f.points, &f.calib, &f.pairs);
-        gpu.points_in_boxes(&f.points, &f.boxes);
+        gpu.try_frustum_crop(&f.points, &f.calib, &f.pairs).expect("GPU frustum crop");
+        gpu.try_points_in_boxes(&f.points, &f.boxes).expect("GPU points in boxes");
     }
     let reps = 7;
     let cpu_crop = time(reps, &frames, &|f| drop(CpuPointOps.frustum_crop(&f.points, &f.calib, &f.pairs)));
-    let gpu_crop = time(reps, &frames, &|f| drop(gpu.frustum_crop(&f.points, &f.calib, &f.pairs)));
+    let gpu_crop = time(reps, &frames, &|f| drop(gpu.try_frustum_crop(&f.points, &f.calib, &f.pairs).expect("GPU frustum crop")));
     let cpu_pib = time(reps, &frames, &|f| drop(CpuPointOps.points_in_boxes(&f.points, &f.boxes)));
-    let gpu_pib = time(reps, &frames, &|f| drop(gpu.points_in_boxes(&f.points, &f.boxes)));
+    let gpu_pib = time(reps, &frames, &|f| drop(gpu.try_points_in_boxes(&f.points, &f.boxes).expect("GPU points in boxes")));
     println!("{:<18} {:>12} {:>12} {:>10}", "kernel", "CPU ms/frame", "GPU ms/frame", "CPU / GPU");
     println!("{:<18} {:>12.3} {:>12.3} {:>10.2}", "frustum_crop", cpu_crop, gpu_crop, cpu_crop / gpu_crop);
     println!("{:<18} {:>12.3} {:>12.3} {:>10.2}", "points_in_boxes", cpu_pib, gpu_pib, cpu_pib / gpu_pib);

@@ -9,6 +9,7 @@
 use bytemuck::{Pod, Zeroable};
 use fusion::point_ops::{projection_matrices_f32, BoxParamsF32, CpuPointOps, ImageBoxF32, PointOps};
 use geometry::{Box2d, Box3d, Calib};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use wgpu::util::DeviceExt;
 
@@ -44,6 +45,13 @@ impl GpuContext {
     /// Open the first GPU adapter of a native backend (no window, no GL), then run
     /// [`GpuContext::self_check`]: a driver that miscomputes is refused.
     pub fn new() -> Result<Arc<GpuContext>, GpuError> {
+        Self::open(None)
+    }
+
+    /// As [`GpuContext::new`], with the device's features given (`None`: what Burn needs,
+    /// [`GpuContext::features_for_burn`]). Fewer features are for the point kernels alone; the
+    /// tests open such a device to check that Burn's failure on it is an error, not a panic.
+    pub fn open(features: Option<wgpu::Features>) -> Result<Arc<GpuContext>, GpuError> {
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
         desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
         let instance = wgpu::Instance::new(desc);
@@ -62,14 +70,25 @@ impl GpuContext {
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("hlcf"),
-            required_features: wgpu::Features::empty(),
+            required_features: features.unwrap_or_else(|| Self::features_for_burn(&adapter)),
             required_limits: limits.clone(),
+            // Burn's runtime batches its own allocations (as its own device does).
+            memory_hints: wgpu::MemoryHints::MemoryUsage,
             ..Default::default()
         }))
         .map_err(|e| GpuError(format!("cannot open {} ({:?}): {e}", info.name, info.backend)))?;
         let ctx = Arc::new(GpuContext { instance, adapter, device, queue, info, limits });
         ctx.self_check()?;
         Ok(ctx)
+    }
+
+    /// The features the device is opened with: everything the adapter offers, as Burn's own
+    /// wgpu device does. cubecl decides from the *adapter's* features what it uses (timestamp
+    /// queries for profiling, f16, subgroups), so a device opened with fewer makes its first
+    /// profiled launch fail validation. Left out: mappable primary buffers (Burn leaves them
+    /// out too) and wgpu's experimental features (they need an unsafe opt-in we do not give).
+    pub fn features_for_burn(adapter: &wgpu::Adapter) -> wgpu::Features {
+        adapter.features() - wgpu::Features::MAPPABLE_PRIMARY_BUFFERS - wgpu::Features::all_experimental_mask()
     }
 
     /// One line naming the device and driver.
@@ -251,11 +270,20 @@ struct BoxGpu {
 }
 
 /// GPU twin of `CpuPointOps` on the shared device. Buffers are kept between calls.
+///
+/// Two ways to call it: the `PointOps` methods never fail (a GPU error, or an input too large
+/// for one binding, is answered by the CPU twin with a one-line notice, and counted in
+/// [`GpuPointOps::fallbacks`]); `try_frustum_crop` / `try_points_in_boxes` run on the GPU or
+/// return the error, never the CPU's answer: tests and benchmarks use those, so a GPU path that
+/// silently falls back cannot pass for a working one.
 pub struct GpuPointOps {
     ctx: Arc<GpuContext>,
     crop: wgpu::ComputePipeline,
     pib: wgpu::ComputePipeline,
     bufs: Mutex<Buffers>,
+    /// The largest buffer one binding may hold: the device's limit, or less (`with_max_binding`).
+    max_binding: u64,
+    fallbacks: AtomicU64,
 }
 
 impl GpuPointOps {
@@ -273,16 +301,61 @@ impl GpuPointOps {
             first: Reusable::new("first box"),
             params: uniform(d, &[0; 4]),
         };
-        GpuPointOps { ctx, crop, pib, bufs: Mutex::new(bufs) }
+        let max_binding = (ctx.limits.max_storage_buffer_binding_size as u64).min(ctx.limits.max_buffer_size / 2);
+        GpuPointOps { ctx, crop, pib, bufs: Mutex::new(bufs), max_binding, fallbacks: AtomicU64::new(0) }
+    }
+
+    /// Cap the bytes one binding may hold below the device's limit (to bound GPU memory, and to
+    /// exercise the fallback in tests). Inputs over the cap go to the CPU twin.
+    pub fn with_max_binding(mut self, bytes: u64) -> GpuPointOps {
+        self.max_binding = self.max_binding.min(bytes);
+        self
+    }
+
+    /// How many calls the CPU twin answered instead of the GPU so far.
+    pub fn fallbacks(&self) -> u64 {
+        self.fallbacks.load(Ordering::Relaxed)
     }
 
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
     }
 
-    /// Inputs larger than one storage binding go to the CPU twin (identical results).
-    fn fits(&self, bytes: u64) -> bool {
-        bytes <= self.ctx.limits.max_storage_buffer_binding_size as u64 && bytes <= self.ctx.limits.max_buffer_size / 2
+    /// An error unless `bytes` fit one storage binding.
+    fn fits(&self, what: &str, bytes: u64) -> Result<(), GpuError> {
+        if bytes <= self.max_binding {
+            Ok(())
+        } else {
+            Err(GpuError(format!("{what} take {bytes} bytes, more than one GPU binding holds ({})", self.max_binding)))
+        }
+    }
+
+    /// The CPU twin answers; counted, and said once per process.
+    fn fall_back<T>(&self, what: &str, e: &GpuError, cpu: impl FnOnce() -> T) -> T {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        self.fallbacks.fetch_add(1, Ordering::Relaxed);
+        ONCE.call_once(|| eprintln!("notice: GPU {what} on {} failed ({e}); the CPU twin answers instead", self.ctx.describe()));
+        cpu()
+    }
+
+    /// Points inside both boxes of each stereo pair, computed on the GPU, or the error.
+    pub fn try_frustum_crop(&self, points: &[[f32; 4]], calib: &Calib, pairs: &[(Box2d, Box2d)]) -> Result<Vec<Vec<u32>>, GpuError> {
+        if points.is_empty() || pairs.is_empty() {
+            return Ok(vec![Vec::new(); pairs.len()]);
+        }
+        self.fits("the points", (points.len() * 16) as u64)?;
+        self.fits("the box pairs", (pairs.len() * 32) as u64)?;
+        self.ctx.checked(|| self.run_frustum_crop(points, calib, pairs))
+    }
+
+    /// Per-box point counts and each point's first box, computed on the GPU, or the error.
+    pub fn try_points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> Result<(Vec<u32>, Vec<i32>), GpuError> {
+        if points.is_empty() || boxes.is_empty() {
+            return Ok((vec![0; boxes.len()], vec![-1; points.len()]));
+        }
+        self.fits("the points", (points.len() * 16) as u64)?;
+        self.fits("the boxes", (boxes.len() * 32) as u64)?;
+        self.ctx.checked(|| self.run_points_in_boxes(points, boxes))
     }
 
     fn workgroups(n: usize) -> u32 {
@@ -297,50 +370,24 @@ impl GpuPointOps {
     }
 }
 
-/// Say once per process that a GPU call failed and the CPU twin answered instead.
-fn fell_back(what: &str, e: &GpuError) {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| eprintln!("notice: GPU {what} failed ({e}); the CPU twin answers instead"));
-}
-
 impl PointOps for GpuPointOps {
     fn frustum_crop(&self, points: &[[f32; 4]], calib: &Calib, pairs: &[(Box2d, Box2d)]) -> Vec<Vec<u32>> {
-        if points.is_empty() || pairs.is_empty() {
-            return vec![Vec::new(); pairs.len()];
-        }
-        if !self.fits((points.len() * 16) as u64) || !self.fits((pairs.len() * 32) as u64) {
-            return CpuPointOps.frustum_crop(points, calib, pairs);
-        }
-        match self.ctx.checked(|| self.try_frustum_crop(points, calib, pairs)) {
-            Ok(Some(r)) => r,
-            Ok(None) => CpuPointOps.frustum_crop(points, calib, pairs),
-            Err(e) => {
-                fell_back("frustum crop", &e);
-                CpuPointOps.frustum_crop(points, calib, pairs)
-            }
-        }
+        self.try_frustum_crop(points, calib, pairs)
+            .unwrap_or_else(|e| self.fall_back("frustum crop", &e, || CpuPointOps.frustum_crop(points, calib, pairs)))
     }
 
     fn points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> (Vec<u32>, Vec<i32>) {
-        if points.is_empty() || boxes.is_empty() {
-            return (vec![0; boxes.len()], vec![-1; points.len()]);
-        }
-        if !self.fits((points.len() * 16) as u64) || !self.fits((boxes.len() * 32) as u64) {
-            return CpuPointOps.points_in_boxes(points, boxes);
-        }
-        match self.ctx.checked(|| self.try_points_in_boxes(points, boxes)) {
-            Ok(r) => r,
-            Err(e) => {
-                fell_back("points in boxes", &e);
-                CpuPointOps.points_in_boxes(points, boxes)
-            }
-        }
+        self.try_points_in_boxes(points, boxes)
+            .unwrap_or_else(|e| self.fall_back("points in boxes", &e, || CpuPointOps.points_in_boxes(points, boxes)))
+    }
+
+    fn fallbacks(&self) -> u64 {
+        GpuPointOps::fallbacks(self)
     }
 }
 
 impl GpuPointOps {
-    /// `None` when the hits would not fit one binding (the caller asks the CPU twin).
-    fn try_frustum_crop(&self, points: &[[f32; 4]], calib: &Calib, pairs: &[(Box2d, Box2d)]) -> Result<Option<Vec<Vec<u32>>>, GpuError> {
+    fn run_frustum_crop(&self, points: &[[f32; 4]], calib: &Calib, pairs: &[(Box2d, Box2d)]) -> Result<Vec<Vec<u32>>, GpuError> {
         let ctx = &*self.ctx;
         let mut b = self.bufs.lock().unwrap_or_else(|e| e.into_inner());
         let [ml, mr] = projection_matrices_f32(calib);
@@ -376,11 +423,9 @@ impl GpuPointOps {
         // Hits are at most points x pairs: sum in u64 and refuse what one binding cannot hold.
         let total: u64 = counts.iter().map(|&c| c as u64).sum();
         if total == 0 {
-            return Ok(Some(vec![Vec::new(); k]));
+            return Ok(vec![Vec::new(); k]);
         }
-        if !self.fits(total * 4) {
-            return Ok(None);
-        }
+        self.fits("the frustums' hits", total * 4)?;
         let mut offsets = Vec::with_capacity(k);
         let mut acc = 0u32;
         for c in &counts {
@@ -396,7 +441,7 @@ impl GpuPointOps {
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         self.dispatch(&mut enc, &self.crop, &bg, points.len());
         let flat = ctx.read_u32(enc, b.indices.buf.as_ref().unwrap(), total as usize)?;
-        Ok(Some(offsets
+        Ok(offsets
             .iter()
             .zip(&counts)
             .map(|(&o, &c)| {
@@ -405,10 +450,10 @@ impl GpuPointOps {
                 seg.sort_unstable();
                 seg
             })
-            .collect()))
+            .collect())
     }
 
-    fn try_points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> Result<(Vec<u32>, Vec<i32>), GpuError> {
+    fn run_points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> Result<(Vec<u32>, Vec<i32>), GpuError> {
         let ctx = &*self.ctx;
         let mut b = self.bufs.lock().unwrap_or_else(|e| e.into_inner());
         let params: Vec<BoxGpu> = boxes

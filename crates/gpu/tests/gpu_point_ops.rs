@@ -32,7 +32,8 @@ fn roots() -> Vec<kitti::KittiRoot> {
 }
 
 fn assert_same(gpu: &GpuPointOps, points: &[[f32; 4]], calib: &geometry::Calib, pairs: &[(Box2d, Box2d)], boxes: &[Box3d], what: &str) -> usize {
-    let g = gpu.frustum_crop(points, calib, pairs);
+    // The strict calls: the GPU's own answer or an error, never the CPU twin's.
+    let g = gpu.try_frustum_crop(points, calib, pairs).unwrap_or_else(|e| panic!("{what}: GPU frustum crop: {e}"));
     let c = CpuPointOps.frustum_crop(points, calib, pairs);
     assert_eq!(g.len(), pairs.len());
     for (k, (a, b)) in g.iter().zip(&c).enumerate() {
@@ -42,7 +43,7 @@ fn assert_same(gpu: &GpuPointOps, points: &[[f32; 4]], calib: &geometry::Calib, 
             panic!("{what}: frustum {k} differs ({} GPU vs {} CPU points; only GPU {only_gpu:?}, only CPU {only_cpu:?})", a.len(), b.len());
         }
     }
-    let (gc, gf) = gpu.points_in_boxes(points, boxes);
+    let (gc, gf) = gpu.try_points_in_boxes(points, boxes).unwrap_or_else(|e| panic!("{what}: GPU points in boxes: {e}"));
     let (cc, cf) = CpuPointOps.points_in_boxes(points, boxes);
     assert!(gc == cc, "{what}: per-box counts differ at box {:?}", gc.iter().zip(&cc).position(|(a, b)| a != b));
     assert!(gf == cf, "{what}: per-point box indices differ at point {:?}", gf.iter().zip(&cf).position(|(a, b)| a != b));
@@ -110,10 +111,10 @@ fn edge_cases() {
     let gt: Vec<Box3d> = root.labels("000107").unwrap().unwrap().iter().filter(|o| o.class().is_some()).map(|o| o.box3d(&calib)).collect();
 
     // No points, no boxes.
-    assert_eq!(g.frustum_crop(&[], &calib, &[(whole, whole)]), vec![Vec::<u32>::new()]);
-    assert!(g.frustum_crop(&points, &calib, &[]).is_empty());
-    assert_eq!(g.points_in_boxes(&[], &gt), (vec![0; gt.len()], vec![]));
-    assert_eq!(g.points_in_boxes(&points[..10], &[]), (vec![], vec![-1; 10]));
+    assert_eq!(g.try_frustum_crop(&[], &calib, &[(whole, whole)]).unwrap(), vec![Vec::<u32>::new()]);
+    assert!(g.try_frustum_crop(&points, &calib, &[]).unwrap().is_empty());
+    assert_eq!(g.try_points_in_boxes(&[], &gt).unwrap(), (vec![0; gt.len()], vec![]));
+    assert_eq!(g.try_points_in_boxes(&points[..10], &[]).unwrap(), (vec![], vec![-1; 10]));
 
     // Whole-image boxes touching the border: exactly the points in both views' fields of view;
     // points behind the camera (half the sweep) never count.
@@ -121,7 +122,7 @@ fn edge_cases() {
     assert!(n > 10_000);
     let behind: Vec<[f32; 4]> = points.iter().filter(|p| p[0] < -1.0).copied().collect();
     assert!(!behind.is_empty());
-    assert_eq!(g.frustum_crop(&behind, &calib, &[(whole, whole)]), vec![Vec::<u32>::new()]);
+    assert_eq!(g.try_frustum_crop(&behind, &calib, &[(whole, whole)]).unwrap(), vec![Vec::<u32>::new()]);
 
     // Sizes that are not multiples of the workgroup size.
     for n in [1usize, 255, 257, 1000, 65_537] {
@@ -140,4 +141,30 @@ fn edge_cases() {
 
     // Buffers are reused: a small frame after a big one is still exact.
     assert_same(g, &points[..300], &calib, &pairs, &gt, "small after big");
+}
+
+#[test]
+fn a_forced_fallback_is_counted_and_the_strict_calls_refuse_it() {
+    let Some(g) = gpu() else { return };
+    let root = kitti::KittiRoot::new(&testdata::sample_root()).unwrap();
+    let calib = root.calib("000107").unwrap();
+    let size = root.left_size("000107").unwrap();
+    let points = root.points("000107").unwrap();
+    let labels = root.labels("000107").unwrap().unwrap();
+    let (pairs, boxes) = common::gt_inputs(&labels, &calib, size);
+    // The shared device, with a binding cap far below the sweep's size: the GPU cannot take it.
+    let small = GpuPointOps::new(g.context().clone()).with_max_binding(1024);
+    let err = small.try_frustum_crop(&points, &calib, &pairs).unwrap_err();
+    assert!(err.to_string().contains("more than one GPU binding holds"), "{err}");
+    assert!(small.try_points_in_boxes(&points, &boxes).is_err());
+    assert_eq!(small.fallbacks(), 0, "the strict calls never fall back");
+    // The trait's calls answer with the CPU twin, and say so in the count.
+    assert_eq!(small.frustum_crop(&points, &calib, &pairs), CpuPointOps.frustum_crop(&points, &calib, &pairs));
+    assert_eq!(small.points_in_boxes(&points, &boxes), CpuPointOps.points_in_boxes(&points, &boxes));
+    assert_eq!(small.fallbacks(), 2);
+    assert_eq!(PointOps::fallbacks(&small), 2);
+    // A few points still fit: the GPU answers and nothing more is counted.
+    let few = &points[..20];
+    assert_eq!(small.frustum_crop(few, &calib, &pairs[..1]), CpuPointOps.frustum_crop(few, &calib, &pairs[..1]));
+    assert_eq!(small.fallbacks(), 2);
 }
