@@ -1,7 +1,9 @@
-//! Choosing where the point kernels run: the GPU through wgpu, or the CPU twin.
+//! Where the work runs: the process's one GPU context (point kernels and networks share it), or
+//! the CPU.
 
 use anyhow::Result;
 use fusion::point_ops::{CpuPointOps, PointOps};
+use std::sync::Arc;
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, clap::ValueEnum)]
 pub enum DeviceChoice {
@@ -10,72 +12,78 @@ pub enum DeviceChoice {
     Cpu,
 }
 
-/// The kernels for `choice`. `Auto` falls back to the CPU with a one-line notice on stderr when
-/// no working GPU is found (no Vulkan driver, or one that fails the self-check).
-pub fn point_ops(choice: DeviceChoice) -> Result<Box<dyn PointOps>> {
+/// The GPU context for `choice`: `None` for the CPU. `Auto` falls back to the CPU with a
+/// one-line notice naming `what` when no working GPU is found (no Vulkan driver, or one that
+/// fails the self-check); `Gpu` makes that an error.
+pub fn gpu_context(choice: DeviceChoice, what: &str) -> Result<Option<Arc<gpu::GpuContext>>> {
     match choice {
-        DeviceChoice::Cpu => Ok(Box::new(CpuPointOps)),
-        DeviceChoice::Gpu => {
-            let ctx = gpu::GpuContext::new().map_err(|e| anyhow::anyhow!("--device gpu: {e}"))?;
-            eprintln!("point kernels on {}", ctx.describe());
-            Ok(Box::new(gpu::GpuPointOps::new(ctx)))
-        }
+        DeviceChoice::Cpu => Ok(None),
+        DeviceChoice::Gpu => gpu::GpuContext::new().map(Some).map_err(|e| anyhow::anyhow!("--device gpu: {e}")),
         DeviceChoice::Auto => match gpu::GpuContext::new() {
-            Ok(ctx) => {
-                eprintln!("point kernels on {}", ctx.describe());
-                Ok(Box::new(gpu::GpuPointOps::new(ctx)))
-            }
+            Ok(ctx) => Ok(Some(ctx)),
             Err(e) => {
-                eprintln!("notice: no usable GPU ({e}); point kernels run on the CPU");
-                Ok(Box::new(CpuPointOps))
+                eprintln!("notice: no usable GPU ({e}); {what} run on the CPU");
+                Ok(None)
             }
         },
     }
 }
 
-/// The Burn device for the networks. The GPU one runs on the same wgpu device as the point
-/// kernels (`gpu::GpuContext`, handed to Burn's runtime), so the process has one GPU context.
-pub fn burn_device(choice: DeviceChoice) -> Result<burn::tensor::Device> {
-    let on_gpu = |ctx: std::sync::Arc<gpu::GpuContext>| -> Result<burn::tensor::Device> {
-        let setup = burn::tensor::wgpu::WgpuSetup {
-            instance: ctx.instance.clone(),
-            adapter: ctx.adapter.clone(),
-            device: ctx.device.clone(),
-            queue: ctx.queue.clone(),
-            backend: ctx.info.backend,
-        };
-        eprintln!("networks on {}", ctx.describe());
-        burn::tensor::Device::wgpu_options().setup(setup).init().map_err(|e| anyhow::anyhow!("Burn on {}: {e}", ctx.describe()))
-    };
-    match choice {
-        DeviceChoice::Cpu => Ok(burn::tensor::Device::flex()),
-        DeviceChoice::Gpu => on_gpu(gpu::GpuContext::new().map_err(|e| anyhow::anyhow!("--device gpu: {e}"))?),
-        DeviceChoice::Auto => match gpu::GpuContext::new() {
-            Ok(ctx) => on_gpu(ctx),
-            Err(e) => {
-                eprintln!("notice: no usable GPU ({e}); the networks run on the CPU");
-                Ok(burn::tensor::Device::flex())
-            }
-        },
+/// The point kernels on `ctx` (the GPU) or the CPU twin.
+pub fn point_ops_on(ctx: Option<&Arc<gpu::GpuContext>>) -> Box<dyn PointOps> {
+    match ctx {
+        Some(ctx) => {
+            eprintln!("point kernels on {}", ctx.describe());
+            Box::new(gpu::GpuPointOps::new(ctx.clone()))
+        }
+        None => Box::new(CpuPointOps),
     }
+}
+
+/// The point kernels for `choice`.
+pub fn point_ops(choice: DeviceChoice) -> Result<Box<dyn PointOps>> {
+    Ok(point_ops_on(gpu_context(choice, "point kernels")?.as_ref()))
+}
+
+/// The Burn device for the networks: `ctx`'s GPU (the same device as the point kernels) or
+/// flex. With `Auto`, a GPU that Burn cannot use is a notice and the CPU.
+pub fn burn_device_on(ctx: Option<&Arc<gpu::GpuContext>>, choice: DeviceChoice) -> Result<burn::tensor::Device> {
+    let Some(ctx) = ctx else { return Ok(burn::tensor::Device::flex()) };
+    match models::burn_device_on(ctx) {
+        Ok(d) => {
+            eprintln!("networks on {}", ctx.describe());
+            Ok(d)
+        }
+        Err(e) if choice == DeviceChoice::Auto => {
+            eprintln!("notice: {}; the networks run on the CPU", crate::panics::one_line(&crate::panics::with_quiet(e.into())));
+            Ok(burn::tensor::Device::flex())
+        }
+        Err(e) => Err(crate::panics::with_quiet(e.into())),
+    }
+}
+
+/// The Burn device for `choice`.
+pub fn burn_device(choice: DeviceChoice) -> Result<burn::tensor::Device> {
+    burn_device_on(gpu_context(choice, "the networks")?.as_ref(), choice)
+}
+
+/// Whether `d` is a GPU device (not flex).
+pub fn is_gpu(d: &burn::tensor::Device) -> bool {
+    *d != burn::tensor::Device::flex()
 }
 
 /// PointPillars weights as safetensors bytes: a file weights_convert wrote, or an mmdet3d `.pth`
-/// checkpoint converted here with the same allow-list reader and key/shape checks.
+/// checkpoint converted in memory with the same allow-list reader, budgets and key/shape checks.
 pub fn pointpillars_weights(path: &std::path::Path, keys: Option<&std::path::Path>) -> Result<Vec<u8>> {
     let is_pth = path.extension().is_some_and(|e| e == "pth" || e == "pt");
     if !is_pth {
         return std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: cannot read weights: {e}", path.display()));
     }
-    let tmp = std::env::temp_dir().join(format!("hlcf-{}-pointpillars.safetensors", std::process::id()));
     let model = weights_convert::Model::PointPillarsKitti3Class;
     let contract = match keys {
         Some(k) => model.contract_from_file(k).map_err(|e| anyhow::anyhow!("{e}"))?,
         None => model.contract(),
     };
-    let res = weights_convert::convert(path, &contract, &tmp)
-        .map_err(|e| anyhow::anyhow!("{e}"))
-        .and_then(|_| std::fs::read(&tmp).map_err(|e| anyhow::anyhow!("{}: {e}", tmp.display())));
-    let _ = std::fs::remove_file(&tmp);
-    res
+    let (bytes, _) = weights_convert::convert_to_bytes(path, &contract).map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(bytes)
 }

@@ -45,20 +45,43 @@ pub fn run(args: Args) -> Result<()> {
         Some(s) => kitti::read_split(s)?,
         None => root.frame_ids()?,
     };
+    // Never into the dataset's folders, nor over an input.
+    let mut inputs = vec![args.weights.as_path()];
+    inputs.extend(args.model_config.as_deref());
+    inputs.extend(args.keys.as_deref());
+    inputs.extend(args.split.as_deref());
+    kitti::guard_output_dir(&args.out, Some(&args.data), &inputs).context("--out")?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let device = crate::device::burn_device(args.device)?;
     let config = match &args.model_config {
         Some(p) => models::PointPillarsConfig::from_json_file(p)?,
         None => models::PointPillarsConfig::kitti_3class(),
     };
+    config.validate().with_context(|| format!("model config {}", args.model_config.as_deref().unwrap_or("(stock)".as_ref()).display()))?;
+    // The model's own range, as mmdet3d's test pipeline crops (PointsRangeFilter).
+    let range = config.point_cloud_range;
     let weights = crate::device::pointpillars_weights(&args.weights, args.keys.as_deref())?;
-    let model = models::PointPillars::load_bytes(config, weights, &device)
-        .with_context(|| format!("loading {}", args.weights.display()))?;
-    eprintln!("PointPillars: {}", match model.engine() {
-        models::Engine::Host => "the CPU's host engine",
-        models::Engine::Burn if device == burn::tensor::Device::flex() => "Burn on the CPU (flex)",
-        models::Engine::Burn => "Burn on the GPU (wgpu)",
-    });
+    let device = crate::device::burn_device(args.device)?;
+    let load = |device: &burn::tensor::Device| {
+        models::PointPillars::load_bytes(config.clone(), weights.clone(), device)
+            .map_err(|e| crate::panics::with_quiet(e.into()))
+            .with_context(|| format!("loading {}", args.weights.display()))
+    };
+    let mut model = match load(&device) {
+        Ok(m) => m,
+        Err(e) if crate::device::is_gpu(&device) && args.device == crate::device::DeviceChoice::Auto => {
+            eprintln!("notice: {}; PointPillars runs on the CPU", crate::panics::one_line(&e));
+            load(&burn::tensor::Device::flex())?
+        }
+        Err(e) => return Err(e),
+    };
+    let say_engine = |m: &models::PointPillars| {
+        eprintln!("PointPillars: {}", match m.engine() {
+            models::Engine::Host => "the CPU's host engine",
+            models::Engine::Burn if !crate::device::is_gpu(m.device()) => "Burn on the CPU (flex)",
+            models::Engine::Burn => "Burn on the GPU (wgpu)",
+        })
+    };
+    say_engine(&model);
 
     let pb = ProgressBar::new(ids.len() as u64);
     pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} frames {elapsed} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
@@ -69,8 +92,20 @@ pub fn run(args: Args) -> Result<()> {
             let size = root.left_size(id)?;
             let points = root.points(id)?;
             let fov = kitti::fov_filter(&points, &calib, size);
-            let input = kitti::range_filter(&fov, &kitti::POINT_CLOUD_RANGE);
-            let dets = model.detect(&input).with_context(|| format!("frame {id}"))?;
+            let input = kitti::range_filter(&fov, &range);
+            let dets = match model.detect(&input) {
+                Ok(d) => d,
+                // A GPU that fails at run time: with --device auto, the CPU takes over for
+                // this frame and the rest; with --device gpu, the frame fails, naming the stage.
+                Err(e) if crate::device::is_gpu(model.device()) && args.device == crate::device::DeviceChoice::Auto => {
+                    let e = crate::panics::with_quiet(e.into());
+                    pb.suspend(|| eprintln!("notice: {}; PointPillars continues on the CPU", crate::panics::one_line(&e)));
+                    model = load(&burn::tensor::Device::flex())?;
+                    pb.suspend(|| say_engine(&model));
+                    model.detect(&input)?
+                }
+                Err(e) => return Err(crate::panics::with_quiet(e.into())),
+            };
             let objects: Vec<kitti::Object> = dets
                 .iter()
                 .filter(|d| d.score >= args.score_thresholds[d.class.index()])

@@ -9,6 +9,7 @@ mod fuse_cmd;
 mod fuse_fit_cmd;
 mod info_cmd;
 mod lidar_cmd;
+mod panics;
 mod viz;
 
 #[derive(Parser)]
@@ -43,6 +44,7 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    panics::install();
     let cli = Cli::parse();
     let res = match cli.command {
         Command::Demo(a) => demo_cmd::run(a),

@@ -9,16 +9,20 @@ use std::sync::Mutex;
 static QUIET: Mutex<Vec<String>> = Mutex::new(Vec::new());
 const KEEP: usize = 4;
 
-/// Install the hook: a panic inside a guarded stage, or on a thread other than main (the GPU
-/// runtime's own threads, whose failure reaches main as an error), is recorded, not printed;
-/// any other panic prints as usual.
+/// Install the hook: a panic on main inside a guarded stage is left to its error; one on another
+/// thread (the GPU runtime's own, whose failure reaches main as an error) is recorded for
+/// [`with_quiet`], not printed; any other panic prints as usual.
 pub fn install() {
     let default = std::panic::take_hook();
     std::panic::set_hook(Box::new(move |info| {
         let thread = std::thread::current();
         let on_main = thread.name() == Some("main");
-        if on_main && !models::in_guarded_stage() {
-            return default(info);
+        if on_main {
+            // Inside a guarded stage the panic's message becomes the stage's error.
+            if !models::in_guarded_stage() {
+                default(info);
+            }
+            return;
         }
         let payload = info
             .payload()
@@ -51,5 +55,41 @@ pub fn with_quiet(e: anyhow::Error) -> anyhow::Error {
         e
     } else {
         anyhow::anyhow!("{e:#} (the GPU runtime reported: {q})")
+    }
+}
+
+/// A long, multi-line error (the GPU stack's chains of causes) as one line for a notice: its
+/// first line and its innermost cause.
+pub fn one_line(e: &anyhow::Error) -> String {
+    let text = format!("{e:#}");
+    let mut lines = text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('^') && !l.starts_with('│'));
+    let first: String = lines.next().unwrap_or("").chars().take(300).collect();
+    match lines.last() {
+        Some(last) if last != first => format!("{first} ... {}", last.trim_start_matches("= ")),
+        _ => first,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_worker_threads_panic_is_kept_quiet_and_reaches_the_error() {
+        super::install();
+        let _ = std::thread::Builder::new().name("cubecl-like".into()).spawn(|| panic!("device lost in a worker")).unwrap().join();
+        let e = super::with_quiet(anyhow::anyhow!("PointPillars forward on the GPU failed"));
+        let s = format!("{e:#}");
+        assert!(s.starts_with("PointPillars forward on the GPU failed (the GPU runtime reported: thread 'cubecl-like'"), "{s}");
+        assert!(s.contains("device lost in a worker"), "{s}");
+        // Taken once: the next error does not repeat it.
+        assert_eq!(super::take_quiet(), "");
+    }
+
+    #[test]
+    fn a_chain_of_causes_becomes_one_line() {
+        let e = anyhow::anyhow!("WGSL compilation failed\n\nCaused by:\n  x\n   │\n   ^^^\n   = Using `u64` values requires SHADER_INT64")
+            .context("PointPillars forward failed");
+        let l = super::one_line(&e);
+        assert!(!l.contains('\n'), "{l}");
+        assert!(l.starts_with("PointPillars forward failed") && l.ends_with("Using `u64` values requires SHADER_INT64"), "{l}");
     }
 }

@@ -4,8 +4,10 @@
 //!
 //! - [`pointpillars`]: the LiDAR branch (mmdet3d PointPillars, KITTI 3 classes).
 
+pub mod device;
 pub mod pointpillars;
 
+pub use device::{burn_device_on, guarded, in_guarded_stage};
 pub use pointpillars::{Engine, PointPillars, PointPillarsConfig};
 
 use std::path::Path;

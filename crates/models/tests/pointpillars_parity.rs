@@ -95,7 +95,7 @@ fn check_features(f: &Fixture, m: &PointPillars, dev_name: &str) {
     println!("[{} {dev_name}] voxels: {} pillars, {} points, coordinates and features identical", f.name, vox.len(), points.len());
 
     // intermediates
-    let it = m.forward_all(&vox);
+    let it = m.forward_all(&vox).unwrap();
     let mut worst = 0.0f64;
     let mut cmp = |key: &str, t: Vec<f32>, shape: Vec<usize>| {
         let Some(r) = f.io.get(key) else {
@@ -230,7 +230,7 @@ fn engines_match_the_modules() {
     let want = m.net().forward_all(pillars, flat, nx, ny);
     for engine in [Engine::Host, Engine::Burn] {
         let m = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap().with_engine(engine).unwrap();
-        let got = m.forward_all(&vox);
+        let got = m.forward_all(&vox).unwrap();
         let mut pairs = vec![
             ("pfn_out".to_string(), to_vec(got.pfn_out).unwrap(), to_vec(want.pfn_out.clone()).unwrap()),
             ("canvas".into(), to_vec(got.canvas).unwrap(), to_vec(want.canvas.clone()).unwrap()),
@@ -263,7 +263,7 @@ fn two_layer_pfn_engines_agree() {
     let vox = host.voxelize(&points);
     // the same random weights in the Burn engine
     let burn = PointPillars::from_modules(cfg, host.net().clone(), &dev).unwrap().with_engine(Engine::Burn).unwrap();
-    let (a, b) = (host.forward_all(&vox), burn.forward_all(&vox));
+    let (a, b) = (host.forward_all(&vox).unwrap(), burn.forward_all(&vox).unwrap());
     for (name, x, y) in [
         ("pfn_out", to_vec(a.pfn_out).unwrap(), to_vec(b.pfn_out).unwrap()),
         ("cls_score", to_vec(a.head.cls_score).unwrap(), to_vec(b.head.cls_score).unwrap()),
@@ -305,4 +305,28 @@ fn voxels_outside_the_grid_are_an_error() {
     vox.coors[1][2] = 0;
     vox.features.pop();
     assert!(m.run(&vox).unwrap_err().to_string().contains("feature values"));
+}
+
+/// A GPU failure inside Burn or cubecl is the call's error, naming the stage and the device,
+/// never a panic that unwinds into the caller. Provoked the way the CLI once did it: a device
+/// opened without the features cubecl reads off the adapter (timestamp queries).
+#[test]
+fn a_gpu_failure_is_an_error_not_a_panic() {
+    let Some(f) = tiny() else { return };
+    if wgpu_device().is_none() {
+        return;
+    }
+    let ctx = gpu::GpuContext::open(Some(burn::tensor::wgpu::wgpu::Features::empty())).unwrap();
+    if !ctx.adapter.features().contains(burn::tensor::wgpu::wgpu::Features::TIMESTAMP_QUERY) {
+        eprintln!("SKIPPED: this adapter has no timestamp queries, so a featureless device does not fail");
+        return;
+    }
+    let dev = models::burn_device_on(&ctx).unwrap();
+    let points: Vec<[f32; 4]> = f.io["points"].to_f32().chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+    let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        PointPillars::load(f.cfg.clone(), &f.weights, &dev).and_then(|m| m.detect(&points))
+    }));
+    let res = res.expect("a panic unwound out of the models crate");
+    let err = res.expect_err("Burn on a device without timestamp queries was expected to fail").to_string();
+    assert!(err.contains("PointPillars") && err.contains("failed"), "{err}");
 }

@@ -194,8 +194,27 @@ impl PointPillarsConfig {
         if self.anchor_rotations.is_empty() {
             return bad("anchor_rotations is empty".into());
         }
-        if self.voxel_size.iter().any(|v| !(*v > 0.0)) {
+        if self.voxel_size.iter().any(|v| !(*v > 0.0) || !v.is_finite()) {
             return bad(format!("voxel_size must be positive: {:?}", self.voxel_size));
+        }
+        if self.point_cloud_range.iter().any(|v| !v.is_finite()) || (0..3).any(|i| self.point_cloud_range[3 + i] <= self.point_cloud_range[i]) {
+            return bad(format!("point_cloud_range must be finite with min < max: {:?}", self.point_cloud_range));
+        }
+        // Every map is allocated from these sizes: a config (an untrusted file) may not ask for
+        // more than this. The stock KITTI model has a 432 x 496 grid, 64 to 384 channels.
+        let [gx, gy, _] = self.grid_size();
+        let widest = self.feat_channels.iter().chain(&self.out_channels).chain(&self.neck_out_channels).copied().max().unwrap_or(0);
+        if gx == 0 || gy == 0 || gx * gy > MAX_GRID_CELLS || widest > MAX_CHANNELS || widest * gx * gy > MAX_MAP_VALUES {
+            return bad(format!(
+                "the grid is {gx} x {gy} cells with up to {widest} channels: at most {MAX_GRID_CELLS} cells, {MAX_CHANNELS} channels and {MAX_MAP_VALUES} values per map are accepted (voxel_size {:?} over point_cloud_range {:?})",
+                self.voxel_size, self.point_cloud_range
+            ));
+        }
+        if self.max_num_points > MAX_POINTS_PER_PILLAR || self.max_voxels > MAX_PILLARS || self.layer_nums.iter().any(|&l| l > MAX_LAYERS_PER_BLOCK) {
+            return bad(format!(
+                "max_num_points {} (at most {MAX_POINTS_PER_PILLAR}), max_voxels {} (at most {MAX_PILLARS}), layer_nums {:?} (at most {MAX_LAYERS_PER_BLOCK} each)",
+                self.max_num_points, self.max_voxels, self.layer_nums
+            ));
         }
         if self.grid_size()[2] != 1 {
             return bad(format!("pillars need one voxel in z, the grid is {:?}", self.grid_size()));
@@ -224,6 +243,14 @@ impl PointPillarsConfig {
         Ok(())
     }
 }
+
+/// Bounds on what a config may ask for (see `validate`).
+pub const MAX_GRID_CELLS: usize = 1 << 24;
+pub const MAX_CHANNELS: usize = 4096;
+pub const MAX_MAP_VALUES: usize = 1 << 28;
+pub const MAX_POINTS_PER_PILLAR: usize = 1024;
+pub const MAX_PILLARS: usize = 1 << 20;
+pub const MAX_LAYERS_PER_BLOCK: usize = 64;
 
 /// The JSON of tools/mmdet3d_reference (`config_numbers`): what mmdet3d's resolved config says.
 /// Switches this implementation does not have are refused by name.

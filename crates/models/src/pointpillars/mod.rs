@@ -126,17 +126,21 @@ impl PointPillars {
     /// the file must be used (BatchNorm's `num_batches_tracked` aside), else an error names them.
     pub fn load(config: PointPillarsConfig, weights: &Path, device: &Device) -> Result<Self, Error> {
         config.validate()?;
-        let mut net = PointPillarsNet::init(&config, device);
-        weights::load_safetensors(&mut net, weights)?;
-        Self::from_net(config, net, device)
+        crate::guarded("PointPillars: loading weights", device, || {
+            let mut net = PointPillarsNet::init(&config, device);
+            weights::load_safetensors(&mut net, weights)?;
+            Self::from_net(config, net, device)
+        })
     }
 
     /// Load weights from safetensors bytes in memory (same checks as [`PointPillars::load`]).
     pub fn load_bytes(config: PointPillarsConfig, bytes: Vec<u8>, device: &Device) -> Result<Self, Error> {
         config.validate()?;
-        let mut net = PointPillarsNet::init(&config, device);
-        weights::load_safetensors_bytes(&mut net, bytes, "<memory>")?;
-        Self::from_net(config, net, device)
+        crate::guarded("PointPillars: loading weights", device, || {
+            let mut net = PointPillarsNet::init(&config, device);
+            weights::load_safetensors_bytes(&mut net, bytes, "<memory>")?;
+            Self::from_net(config, net, device)
+        })
     }
 
     /// The loaded modules (mmdet3d's parameter names).
@@ -199,15 +203,20 @@ impl PointPillars {
 
     /// Every intermediate of the forward pass on these pillars (parity checks), as tensors on
     /// the model's device (host engine: on flex). Needs at least one pillar.
-    pub fn forward_all(&self, vox: &Voxels) -> Intermediates {
-        if let Err(e) = self.check_voxels(vox) {
-            panic!("{e}");
+    pub fn forward_all(&self, vox: &Voxels) -> Result<Intermediates, Error> {
+        self.check_voxels(vox)?;
+        if vox.is_empty() {
+            return Err(Error::Config("voxels: forward_all needs at least one pillar".into()));
         }
         let [nx, ny, _] = self.config.grid_size();
         let plan = match &self.runner {
-            Runner::Host(host) => return host_intermediates(host.forward_all(vox, &self.features(vox), nx, ny), vox.len()),
+            Runner::Host(host) => return Ok(host_intermediates(host.forward_all(vox, &self.features(vox), nx, ny), vox.len())),
             Runner::Burn(plan) => plan,
         };
+        crate::guarded("PointPillars forward", &self.device, || Ok(self.burn_intermediates(plan, vox, nx, ny)))
+    }
+
+    fn burn_intermediates(&self, plan: &InferenceNet, vox: &Voxels, nx: usize, ny: usize) -> Intermediates {
         let (pillars, flat) = self.pillar_inputs(vox);
         let pfn_out = plan.pfn(pillars);
         let canvas = PointPillarsNet::scatter(pfn_out.clone(), flat, nx, ny);
@@ -229,14 +238,17 @@ impl PointPillars {
             Runner::Host(host) => return Ok(host.forward(vox, &self.features(vox), nx, ny)),
             Runner::Burn(plan) => plan,
         };
-        let canvas = if vox.is_empty() {
-            Tensor::<4>::zeros([1, self.config.pillar_channels(), ny, nx], &self.device)
-        } else {
-            let (pillars, flat) = self.pillar_inputs(vox);
-            PointPillarsNet::scatter(plan.pfn(pillars), flat, nx, ny)
-        };
-        let (chunks, h, w) = plan.neck_chunks(plan.backbone(canvas));
-        self.head_maps(head_output(plan.head(chunks, h, w)))
+        // Burn and cubecl report device failures by panicking: make them this call's error.
+        crate::guarded("PointPillars forward", &self.device, || {
+            let canvas = if vox.is_empty() {
+                Tensor::<4>::zeros([1, self.config.pillar_channels(), ny, nx], &self.device)
+            } else {
+                let (pillars, flat) = self.pillar_inputs(vox);
+                PointPillarsNet::scatter(plan.pfn(pillars), flat, nx, ny)
+            };
+            let (chunks, h, w) = plan.neck_chunks(plan.backbone(canvas));
+            self.head_maps(head_output(plan.head(chunks, h, w)))
+        })
     }
 
     /// Read head outputs (tensors) back to the host.

@@ -96,11 +96,17 @@ pub fn rel_err(a: &[f32], b: &[f32]) -> (f64, f64) {
     (if m > 0.0 { d / m } else { d }, d)
 }
 
-/// A wgpu device, or: in CI a loud failure, elsewhere a printed skip.
+/// A wgpu device, or: in CI a loud failure, elsewhere a printed skip. Built as the CLI builds
+/// it: the process's `gpu::GpuContext` handed to Burn (`models::burn_device_on`), so these tests
+/// run the path users take, not Burn's own device.
 pub fn wgpu_device() -> Option<burn::tensor::Device> {
     use std::sync::OnceLock;
     static DEV: OnceLock<Option<burn::tensor::Device>> = OnceLock::new();
-    DEV.get_or_init(|| match burn::tensor::Device::wgpu_options().init() {
+    let open = || -> Result<burn::tensor::Device, String> {
+        let ctx = gpu::GpuContext::new().map_err(|e| e.to_string())?;
+        models::burn_device_on(&ctx).map_err(|e| e.to_string())
+    };
+    DEV.get_or_init(|| match open() {
         Ok(d) => Some(d),
         Err(e) if std::env::var_os("CI").is_some() => panic!("CI must run the GPU tests on a Vulkan driver: {e}"),
         Err(e) => {
