@@ -496,8 +496,13 @@ fn subsets() -> Vec<Vec<usize>> {
     s
 }
 
+/// What the README reports for these recoveries (BEV centre errors 0.03-0.18 m, BEV IoU
+/// 0.848-0.913), with a margin for the other subsets of removed cars.
+const MAX_CENTRE_ERR: f64 = 0.25;
+const MIN_BEV_IOU: f64 = 0.8;
+
 /// Check one run: every removed object (except those in `not_expected`) comes back exactly once,
-/// class Car, within 1 m in BEV; nothing else comes back.
+/// class Car, within `MAX_CENTRE_ERR` in BEV and with `MIN_BEV_IOU`; nothing else comes back.
 fn check(fd: &FrameData, removed: &[usize], cfg: &RecoveryConfig, not_expected: &[usize], tag: &str) {
     let (got, out) = recover_removed(fd, removed, cfg);
     let expected: Vec<usize> = removed.iter().copied().filter(|i| !not_expected.contains(i)).collect();
@@ -513,13 +518,14 @@ fn check(fd: &FrameData, removed: &[usize], cfg: &RecoveryConfig, not_expected: 
     assert_eq!(objs, expected, "{tag} {removed:?}: recovered objects");
     for (g, d) in got.iter().zip(&out.dets) {
         assert_eq!(d.class, Class::Car);
-        assert!(g.centre_err < 1.0, "{tag}: car {} BEV centre {:.2} m off", g.object, g.centre_err);
+        assert!(g.centre_err < MAX_CENTRE_ERR, "{tag}: car {} BEV centre {:.2} m off", g.object, g.centre_err);
+        assert!(g.bev > MIN_BEV_IOU, "{tag}: car {} BEV IoU {:.3}", g.object, g.bev);
         assert!(d.score > 0.0 && d.score.is_finite());
     }
 }
 
 #[test]
-fn kitti_000107_every_removed_car_is_recovered_within_1m() {
+fn kitti_000107_every_removed_car_is_recovered_as_the_readme_reports() {
     let fd = frame_000107();
     // The untouched cars stay matched: their GT boxes project onto their own 2D boxes with
     // IoU > tau_b = 0.5 in both views (what Bbox Matching needs), so they never reach recovery.
@@ -582,7 +588,7 @@ fn kitti_000107_full_pipeline_recovers_exactly_the_removed_cars() {
         assert_eq!(kept, lidar.len(), "removed {removed:?}");
         let rec: Vec<&Det3d> = out.dets.iter().filter(|d| d.origin == Origin::Recovered).map(|d| &d.det).collect();
         assert_eq!(rec.len(), removed.len(), "removed {removed:?}: {:?}", out.stats);
-        // One to one with the removed cars, within 1 m.
+        // One to one with the removed cars, as close as the README reports.
         let mut used = [false; 7];
         for d in rec {
             let (k, err) = removed
@@ -590,7 +596,7 @@ fn kitti_000107_full_pipeline_recovers_exactly_the_removed_cars() {
                 .map(|&i| (i, (d.bbox.x - fd.objects[i].box3d.x).hypot(d.bbox.y - fd.objects[i].box3d.y)))
                 .min_by(|a, b| a.1.total_cmp(&b.1))
                 .unwrap();
-            assert!(err < 1.0 && !used[k], "removed {removed:?}: car {k} at {err:.2} m");
+            assert!(err < MAX_CENTRE_ERR && !used[k], "removed {removed:?}: car {k} at {err:.2} m");
             used[k] = true;
             assert_eq!(d.class, Class::Car);
         }
