@@ -106,7 +106,7 @@ fn fuzz_config_files() {
     fuzz::run("config_toml", Kind::Text, &seeds, KEYS, fuzz::cases(SMOKE), check_toml).assert_clean();
 }
 
-/// From a file, every error starts with the file's name.
+/// From a file, every error starts with the file's name (a twentieth of the cases: each writes a file).
 #[test]
 fn fuzz_config_files_read_from_disk() {
     let d = tempfile::tempdir().unwrap();
@@ -123,7 +123,7 @@ fn fuzz_config_files_read_from_disk() {
             Err(e) => Err(format!("error does not name the file and a line or key: {e}")),
         }
     };
-    fuzz::run("config_file", Kind::Text, &seeds, KEYS, fuzz::cases(SMOKE / 20), check).assert_clean();
+    fuzz::run("config_file", Kind::Text, &seeds, KEYS, fuzz::cases(SMOKE) / 20, check).assert_clean();
 }
 
 fn check_set(bytes: &[u8]) -> Result<(), String> {
