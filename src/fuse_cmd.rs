@@ -30,39 +30,66 @@ use serde_json::json;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
+/// The inputs and fusion settings that `hlcf fuse` and `hlcf fuse-fit` share.
 #[derive(clap::Args)]
-pub struct Args {
+pub struct FusionInputs {
     /// KITTI object root (the folder holding training/, or training/ itself): calib/, and where
     /// present image_2/, image_3/ (sizes) and velodyne/ (recovery).
     #[arg(long)]
-    data: PathBuf,
+    pub data: PathBuf,
     /// Folder of the LiDAR detector's KITTI result files, <id>.txt, 16 columns.
     #[arg(long)]
-    lidar: PathBuf,
+    pub lidar: PathBuf,
     /// Left-image 2D detections: a folder of KITTI-format files (<id>.txt, score last) or one
     /// file of lines `<image path> <class id> <score> <xmin> <ymin> <xmax> <ymax>`.
     #[arg(long)]
-    rgb_left: PathBuf,
+    pub rgb_left: PathBuf,
     /// Right-image 2D detections, same formats (needed for matching in image_3 and recovery).
     #[arg(long)]
-    rgb_right: Option<PathBuf>,
-    /// Output folder for the fused KITTI result files and summary.json.
-    #[arg(long)]
-    out: PathBuf,
+    pub rgb_right: Option<PathBuf>,
     /// Fusion configuration (TOML); keys not given keep the defaults.
     #[arg(long)]
-    config: Option<PathBuf>,
+    pub config: Option<PathBuf>,
     /// Override a configuration key, e.g. `--set matching.unmatched=remove`,
     /// `--set rgb.score_thresholds=[0.4,0.4,0.7]`, `--set modules.semantic=false` (repeatable,
     /// applied after --config).
     #[arg(long = "set", value_name = "KEY=VALUE")]
-    set: Vec<String>,
+    pub set: Vec<String>,
     /// The paper's rules where hlcf's defaults differ: unmatched LiDAR boxes removed
     /// (`matching.unmatched = "remove"`), verification on unclamped projections
     /// (`recovery.clamp_projection = false`); applied
     /// before --set.
     #[arg(long)]
-    paper: bool,
+    pub paper: bool,
+}
+
+impl FusionInputs {
+    /// The effective configuration: the defaults, then --config, then --paper, then --set.
+    pub fn config(&self) -> Result<FusionConfig> {
+        let mut cfg = match &self.config {
+            Some(p) => FusionConfig::from_file(p)?,
+            None => FusionConfig::default(),
+        };
+        if self.paper {
+            // The release's behaviour where hlcf's defaults differ from it.
+            let paper = FusionConfig::paper();
+            cfg.matching.unmatched = paper.matching.unmatched;
+            cfg.recovery.clamp_projection = paper.recovery.clamp_projection;
+        }
+        for s in &self.set {
+            cfg.set(s)?;
+        }
+        Ok(cfg)
+    }
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub inputs: FusionInputs,
+    /// Output folder for the fused KITTI result files and summary.json.
+    #[arg(long)]
+    out: PathBuf,
     /// ImageSets file of the frames to fuse; default: every frame of calib/.
     #[arg(long)]
     split: Option<PathBuf>,
@@ -199,7 +226,7 @@ fn load(ctx: &Ctx, id: &str) -> Result<Loaded> {
     };
     let right_size = root.right_size(id)?;
 
-    let lidar_path = ctx.args.lidar.join(format!("{id}.txt"));
+    let lidar_path = ctx.args.inputs.lidar.join(format!("{id}.txt"));
     let lidar_missing = !lidar_path.exists();
     let objects = if lidar_missing { Vec::new() } else { kitti::read_objects(&lidar_path, ScoreColumn::Required)? };
     let mut lidar = Vec::with_capacity(objects.len());
@@ -275,35 +302,23 @@ pub(crate) fn fill_min_max(cfg: &mut FusionConfig, ctx_ids: &[String], lidar_dir
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let mut cfg = match &args.config {
-        Some(p) => FusionConfig::from_file(p)?,
-        None => FusionConfig::default(),
-    };
-    if args.paper {
-        // The release's behaviour where hlcf's defaults differ from it.
-        let paper = FusionConfig::paper();
-        cfg.matching.unmatched = paper.matching.unmatched;
-        cfg.recovery.clamp_projection = paper.recovery.clamp_projection;
-    }
-    for s in &args.set {
-        cfg.set(s)?;
-    }
+    let mut cfg = args.inputs.config()?;
     if args.print_config {
         print!("{}", cfg.to_toml_string());
         return Ok(());
     }
-    let root = KittiRoot::new(&args.data)?;
-    if !args.lidar.is_dir() {
-        bail!("{}: --lidar must be a folder of <id>.txt result files", args.lidar.display());
+    let root = KittiRoot::new(&args.inputs.data)?;
+    if !args.inputs.lidar.is_dir() {
+        bail!("{}: --lidar must be a folder of <id>.txt result files", args.inputs.lidar.display());
     }
     // Not into the dataset's folders, nor over, inside or around an input.
-    let inputs: Vec<&Path> = [Some(args.lidar.as_path()), Some(args.rgb_left.as_path()), args.rgb_right.as_deref()]
+    let inputs: Vec<&Path> = [Some(args.inputs.lidar.as_path()), Some(args.inputs.rgb_left.as_path()), args.inputs.rgb_right.as_deref()]
         .into_iter()
         .flatten()
         .collect();
-    kitti::guard_output_dir(&args.out, Some(&args.data), &inputs).context("--out")?;
-    let left = Rgb::open(&args.rgb_left)?;
-    let right = args.rgb_right.as_deref().map(Rgb::open).transpose()?;
+    kitti::guard_output_dir(&args.out, Some(&args.inputs.data), &inputs).context("--out")?;
+    let left = Rgb::open(&args.inputs.rgb_left)?;
+    let right = args.inputs.rgb_right.as_deref().map(Rgb::open).transpose()?;
     let ids = match &args.split {
         Some(s) => kitti::read_split(s)?,
         None => root.frame_ids()?,
@@ -317,17 +332,17 @@ pub fn run(args: Args) -> Result<()> {
     // Ids of the inputs that are not in the split.
     let split_set: BTreeSet<&str> = ids.iter().map(|s| s.as_str()).collect();
     let outside = |set: BTreeSet<String>| set.iter().filter(|i| !split_set.contains(i.as_str())).count();
-    let ignored_lidar = outside(txt_ids(&args.lidar)?);
+    let ignored_lidar = outside(txt_ids(&args.inputs.lidar)?);
     let ignored_left = outside(left.ids()?);
     let ignored_right = right.as_ref().map(|r| r.ids()).transpose()?.map_or(0, outside);
 
-    let mut notices = fill_min_max(&mut cfg, &ids, &args.lidar, &left, right.as_ref())?;
+    let mut notices = fill_min_max(&mut cfg, &ids, &args.inputs.lidar, &left, right.as_ref())?;
     for n in &notices {
         eprintln!("notice: {n}");
     }
     let ctx = Ctx { root: &root, args: &args, cfg: &cfg, left: &left, right: right.as_ref(), model: model.as_ref() };
     // The kernels only run for recovery; don't open a GPU for frames that cannot recover.
-    let recovers = args.rgb_right.is_some() && cfg.modules.recovery;
+    let recovers = args.inputs.rgb_right.is_some() && cfg.modules.recovery;
     let ops = crate::device::point_ops(if recovers { args.device } else { crate::device::DeviceChoice::Cpu })?;
     let loc = GeometricBaseline::default();
 

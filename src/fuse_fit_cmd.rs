@@ -19,35 +19,17 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// KITTI object root: calib/ and label_2/, and where present image_2/, image_3/, velodyne/.
-    #[arg(long)]
-    data: PathBuf,
-    /// Folder of the LiDAR detector's KITTI result files, <id>.txt.
-    #[arg(long)]
-    lidar: PathBuf,
-    /// Left-image 2D detections (a folder of KITTI-format files or one file of lines), as for
-    /// `hlcf fuse`.
-    #[arg(long)]
-    rgb_left: PathBuf,
-    /// Right-image 2D detections, same formats.
-    #[arg(long)]
-    rgb_right: Option<PathBuf>,
+    /// The inputs and fusion settings, as for `hlcf fuse` (the root needs label_2/ here); the
+    /// model records the settings its features depend on and `hlcf fuse --score-model` refuses
+    /// other ones.
+    #[command(flatten)]
+    inputs: crate::fuse_cmd::FusionInputs,
     /// ImageSets file of the labelled frames to fit on.
     #[arg(long)]
     split: PathBuf,
     /// The model file to write (TOML).
     #[arg(long)]
     out: PathBuf,
-    /// Fusion configuration (TOML), as for `hlcf fuse`; the model records the settings its
-    /// features depend on and `hlcf fuse --score-model` refuses other ones.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Override a configuration key (repeatable), as for `hlcf fuse`.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    set: Vec<String>,
-    /// The paper's rules where hlcf's defaults differ, as for `hlcf fuse`.
-    #[arg(long)]
-    paper: bool,
     /// Leave out the points-inside-the-box feature even where velodyne/ exists.
     #[arg(long)]
     no_points: bool,
@@ -72,32 +54,21 @@ pub fn open_model(path: &Path, cfg: &mut FusionConfig, ids: &[String], allow_fit
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let mut cfg = match &args.config {
-        Some(p) => FusionConfig::from_file(p)?,
-        None => FusionConfig::default(),
-    };
-    if args.paper {
-        let paper = FusionConfig::paper();
-        cfg.matching.unmatched = paper.matching.unmatched;
-        cfg.recovery.clamp_projection = paper.recovery.clamp_projection;
-    }
-    for s in &args.set {
-        cfg.set(s)?;
-    }
+    let mut cfg = args.inputs.config()?;
     if !cfg.modules.matching {
         bail!("fuse-fit: the score model scores matched evidence: modules.matching must be true");
     }
-    let root = KittiRoot::new(&args.data)?;
-    if !args.lidar.is_dir() {
-        bail!("{}: --lidar must be a folder of <id>.txt result files", args.lidar.display());
+    let root = KittiRoot::new(&args.inputs.data)?;
+    if !args.inputs.lidar.is_dir() {
+        bail!("{}: --lidar must be a folder of <id>.txt result files", args.inputs.lidar.display());
     }
-    let left = Rgb::open(&args.rgb_left)?;
-    let right = args.rgb_right.as_deref().map(Rgb::open).transpose()?;
+    let left = Rgb::open(&args.inputs.rgb_left)?;
+    let right = args.inputs.rgb_right.as_deref().map(Rgb::open).transpose()?;
     let ids = kitti::read_split(&args.split)?;
     if ids.is_empty() {
         bail!("{}: no frames in the split", args.split.display());
     }
-    let notes = crate::fuse_cmd::fill_min_max(&mut cfg, &ids, &args.lidar, &left, right.as_ref())?;
+    let notes = crate::fuse_cmd::fill_min_max(&mut cfg, &ids, &args.inputs.lidar, &left, right.as_ref())?;
     for n in &notes {
         eprintln!("notice: {n}");
     }
@@ -123,7 +94,7 @@ pub fn run(args: Args) -> Result<()> {
             .labels(id)?
             .with_context(|| format!("{}: no label file: fuse-fit needs a labelled split", root.path("label_2", id, "txt").display()))?;
         let gt: Vec<GtObject> = labels.iter().filter_map(|o| GtObject::from_kind(&o.kind, o.box3d(&calib), o.bbox)).collect();
-        let lidar_path = args.lidar.join(format!("{id}.txt"));
+        let lidar_path = args.inputs.lidar.join(format!("{id}.txt"));
         let objects = if lidar_path.exists() { kitti::read_objects(&lidar_path, ScoreColumn::Required)? } else { Vec::new() };
         let mut lidar = Vec::with_capacity(objects.len());
         let mut det_obj = Vec::with_capacity(objects.len());
