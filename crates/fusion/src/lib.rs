@@ -7,6 +7,8 @@
 //!   [`pipeline::fuse_frame`], and [`pipeline::match_and_fuse`] without recovery.
 //! - [`score_model`]: a fitted score fusion (logistic, monotone in the LiDAR score) that can
 //!   replace Semantic Fusion's rule-based score.
+//! - [`sampling`]: PointNet++'s farthest point sampling, ball query and three-NN (mmcv's
+//!   semantics) behind [`sampling::SamplingOps`], for the Frustum PointNet localizer.
 //! - [`assign`]: rectangular linear sum assignment (Jonker-Volgenant / SciPy's algorithm).
 //!
 //! Every threshold lives in [`config::FusionConfig`]. Fusion knows nothing of Burn: points go
@@ -21,5 +23,6 @@ pub mod matching;
 pub mod pipeline;
 pub mod point_ops;
 pub mod recovery;
+pub mod sampling;
 pub mod score_model;
 pub mod semantic;

@@ -4,7 +4,9 @@
 //! The networks' Burn wgpu backend is to be handed this same device and queue, so kernels and
 //! networks share one GPU context. [`GpuPointOps`] is the GPU twin of
 //! `fusion::point_ops::CpuPointOps`: same inputs, the same f32 arithmetic contract, identical
-//! results (tested on real frames).
+//! results (tested on real frames). [`GpuSamplingOps`] (module `sampling`) is the GPU twin of
+//! `fusion::sampling::CpuSamplingOps`: PointNet++'s farthest point sampling, ball query and
+//! three-NN with mmcv's semantics.
 
 use bytemuck::{Pod, Zeroable};
 use fusion::point_ops::{projection_matrices_f32, BoxParamsF32, CpuPointOps, ImageBoxF32, PointOps};
@@ -12,6 +14,9 @@ use geometry::{Box2d, Box3d, Calib};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use wgpu::util::DeviceExt;
+
+mod sampling;
+pub use sampling::{GpuSamplingOps, SamplingGpuError};
 
 const FRUSTUM_CROP_WGSL: &str = include_str!("../../../shaders/frustum_crop.wgsl");
 const POINTS_IN_BOXES_WGSL: &str = include_str!("../../../shaders/points_in_boxes.wgsl");
