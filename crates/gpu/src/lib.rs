@@ -286,9 +286,47 @@ pub struct GpuPointOps {
     crop: wgpu::ComputePipeline,
     pib: wgpu::ComputePipeline,
     bufs: Mutex<Buffers>,
-    /// The largest buffer one binding may hold: the device's limit, or less (`with_max_binding`).
+    guard: FallbackGuard,
+}
+
+/// What the GPU twins share: the cap on one binding's bytes, and the count and one-line notice
+/// of the calls their CPU twin answered instead.
+pub(crate) struct FallbackGuard {
+    /// The largest buffer one binding may hold: the device's limit, or less (`cap`).
     max_binding: u64,
     fallbacks: AtomicU64,
+    notice: std::sync::Once,
+}
+
+impl FallbackGuard {
+    pub(crate) fn new(ctx: &GpuContext) -> FallbackGuard {
+        let max_binding = (ctx.limits.max_storage_buffer_binding_size as u64).min(ctx.limits.max_buffer_size / 2);
+        FallbackGuard { max_binding, fallbacks: AtomicU64::new(0), notice: std::sync::Once::new() }
+    }
+
+    pub(crate) fn cap(&mut self, bytes: u64) {
+        self.max_binding = self.max_binding.min(bytes);
+    }
+
+    pub(crate) fn count(&self) -> u64 {
+        self.fallbacks.load(Ordering::Relaxed)
+    }
+
+    /// An error unless `bytes` fit one storage binding.
+    pub(crate) fn fits(&self, what: &str, bytes: u64) -> Result<(), GpuError> {
+        if bytes <= self.max_binding {
+            Ok(())
+        } else {
+            Err(GpuError(format!("{what} take {bytes} bytes, more than one GPU binding holds ({})", self.max_binding)))
+        }
+    }
+
+    /// The CPU twin answers; counted, and said once per twin.
+    pub(crate) fn fall_back<T>(&self, ctx: &GpuContext, what: &str, e: &GpuError, cpu: impl FnOnce() -> T) -> T {
+        self.fallbacks.fetch_add(1, Ordering::Relaxed);
+        self.notice.call_once(|| eprintln!("notice: GPU {what} on {} failed ({e}); the CPU twin answers instead", ctx.describe()));
+        cpu()
+    }
 }
 
 impl GpuPointOps {
@@ -306,41 +344,24 @@ impl GpuPointOps {
             first: Reusable::new("first box"),
             params: uniform(d, &[0; 4]),
         };
-        let max_binding = (ctx.limits.max_storage_buffer_binding_size as u64).min(ctx.limits.max_buffer_size / 2);
-        GpuPointOps { ctx, crop, pib, bufs: Mutex::new(bufs), max_binding, fallbacks: AtomicU64::new(0) }
+        let guard = FallbackGuard::new(&ctx);
+        GpuPointOps { ctx, crop, pib, bufs: Mutex::new(bufs), guard }
     }
 
     /// Cap the bytes one binding may hold below the device's limit (to bound GPU memory, and to
     /// exercise the fallback in tests). Inputs over the cap go to the CPU twin.
     pub fn with_max_binding(mut self, bytes: u64) -> GpuPointOps {
-        self.max_binding = self.max_binding.min(bytes);
+        self.guard.cap(bytes);
         self
     }
 
     /// How many calls the CPU twin answered instead of the GPU so far.
     pub fn fallbacks(&self) -> u64 {
-        self.fallbacks.load(Ordering::Relaxed)
+        self.guard.count()
     }
 
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
-    }
-
-    /// An error unless `bytes` fit one storage binding.
-    fn fits(&self, what: &str, bytes: u64) -> Result<(), GpuError> {
-        if bytes <= self.max_binding {
-            Ok(())
-        } else {
-            Err(GpuError(format!("{what} take {bytes} bytes, more than one GPU binding holds ({})", self.max_binding)))
-        }
-    }
-
-    /// The CPU twin answers; counted, and said once per process.
-    fn fall_back<T>(&self, what: &str, e: &GpuError, cpu: impl FnOnce() -> T) -> T {
-        static ONCE: std::sync::Once = std::sync::Once::new();
-        self.fallbacks.fetch_add(1, Ordering::Relaxed);
-        ONCE.call_once(|| eprintln!("notice: GPU {what} on {} failed ({e}); the CPU twin answers instead", self.ctx.describe()));
-        cpu()
     }
 
     /// Points inside both boxes of each stereo pair, computed on the GPU, or the error.
@@ -348,8 +369,8 @@ impl GpuPointOps {
         if points.is_empty() || pairs.is_empty() {
             return Ok(vec![Vec::new(); pairs.len()]);
         }
-        self.fits("the points", (points.len() * 16) as u64)?;
-        self.fits("the box pairs", (pairs.len() * 32) as u64)?;
+        self.guard.fits("the points", (points.len() * 16) as u64)?;
+        self.guard.fits("the box pairs", (pairs.len() * 32) as u64)?;
         self.ctx.checked(|| self.run_frustum_crop(points, calib, pairs))
     }
 
@@ -358,8 +379,8 @@ impl GpuPointOps {
         if points.is_empty() || boxes.is_empty() {
             return Ok((vec![0; boxes.len()], vec![-1; points.len()]));
         }
-        self.fits("the points", (points.len() * 16) as u64)?;
-        self.fits("the boxes", (boxes.len() * 32) as u64)?;
+        self.guard.fits("the points", (points.len() * 16) as u64)?;
+        self.guard.fits("the boxes", (boxes.len() * 32) as u64)?;
         self.ctx.checked(|| self.run_points_in_boxes(points, boxes))
     }
 
@@ -378,12 +399,12 @@ impl GpuPointOps {
 impl PointOps for GpuPointOps {
     fn frustum_crop(&self, points: &[[f32; 4]], calib: &Calib, pairs: &[(Box2d, Box2d)]) -> Vec<Vec<u32>> {
         self.try_frustum_crop(points, calib, pairs)
-            .unwrap_or_else(|e| self.fall_back("frustum crop", &e, || CpuPointOps.frustum_crop(points, calib, pairs)))
+            .unwrap_or_else(|e| self.guard.fall_back(&self.ctx, "frustum crop", &e, || CpuPointOps.frustum_crop(points, calib, pairs)))
     }
 
     fn points_in_boxes(&self, points: &[[f32; 4]], boxes: &[Box3d]) -> (Vec<u32>, Vec<i32>) {
         self.try_points_in_boxes(points, boxes)
-            .unwrap_or_else(|e| self.fall_back("points in boxes", &e, || CpuPointOps.points_in_boxes(points, boxes)))
+            .unwrap_or_else(|e| self.guard.fall_back(&self.ctx, "points in boxes", &e, || CpuPointOps.points_in_boxes(points, boxes)))
     }
 
     fn fallbacks(&self) -> u64 {
@@ -430,7 +451,7 @@ impl GpuPointOps {
         if total == 0 {
             return Ok(vec![Vec::new(); k]);
         }
-        self.fits("the frustums' hits", total * 4)?;
+        self.guard.fits("the frustums' hits", total * 4)?;
         let mut offsets = Vec::with_capacity(k);
         let mut acc = 0u32;
         for c in &counts {

@@ -3,9 +3,8 @@
 //! `ball_query.wgsl`, `three_nn.wgsl`) on the shared device, with mmcv's semantics and the CPU
 //! twin's f32 arithmetic: identical results (indices equal, distances bit-equal).
 
-use super::{bind_group, pipeline, GpuContext, GpuError, Reusable, MAX_WORKGROUPS, WORKGROUP};
+use super::{bind_group, pipeline, FallbackGuard, GpuContext, GpuError, Reusable, MAX_WORKGROUPS, WORKGROUP};
 use fusion::sampling::{check_ball_query, check_fps, check_three_nn, fps_block_size, CpuSamplingOps, SamplingError, SamplingOps};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use wgpu::util::DeviceExt;
 
@@ -36,8 +35,7 @@ pub struct GpuSamplingOps {
     ball: wgpu::ComputePipeline,
     nn: wgpu::ComputePipeline,
     bufs: Mutex<Buffers>,
-    max_binding: u64,
-    fallbacks: AtomicU64,
+    guard: FallbackGuard,
 }
 
 /// A sampling call's failure: the input is refused, or the GPU failed.
@@ -87,39 +85,24 @@ impl GpuSamplingOps {
             out: Reusable::new("sampling output"),
             params,
         };
-        let max_binding = ctx.limits.max_storage_buffer_binding_size.min(ctx.limits.max_buffer_size / 2);
-        GpuSamplingOps { ctx, fps, ball, nn, bufs: Mutex::new(bufs), max_binding, fallbacks: AtomicU64::new(0) }
+        let guard = FallbackGuard::new(&ctx);
+        GpuSamplingOps { ctx, fps, ball, nn, bufs: Mutex::new(bufs), guard }
     }
 
     /// Cap the bytes one binding may hold below the device's limit (to bound GPU memory, and to
     /// exercise the fallback in tests). Inputs over the cap go to the CPU twin.
     pub fn with_max_binding(mut self, bytes: u64) -> GpuSamplingOps {
-        self.max_binding = self.max_binding.min(bytes);
+        self.guard.cap(bytes);
         self
     }
 
     /// How many calls the CPU twin answered instead of the GPU so far.
     pub fn fallbacks(&self) -> u64 {
-        self.fallbacks.load(Ordering::Relaxed)
+        self.guard.count()
     }
 
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
-    }
-
-    fn fits(&self, what: &str, bytes: u64) -> Result<(), GpuError> {
-        if bytes <= self.max_binding {
-            Ok(())
-        } else {
-            Err(GpuError(format!("{what} take {bytes} bytes, more than one GPU binding holds ({})", self.max_binding)))
-        }
-    }
-
-    fn fall_back<T>(&self, what: &str, e: &GpuError, cpu: impl FnOnce() -> T) -> T {
-        static ONCE: std::sync::Once = std::sync::Once::new();
-        self.fallbacks.fetch_add(1, Ordering::Relaxed);
-        ONCE.call_once(|| eprintln!("notice: GPU {what} on {} failed ({e}); the CPU twin answers instead", self.ctx.describe()));
-        cpu()
     }
 
     /// Farthest point sampling on the GPU, or the error (input refused, or the GPU failed).
@@ -152,9 +135,9 @@ impl GpuSamplingOps {
         if batch == 0 || npoint == 0 {
             return Ok(Vec::new());
         }
-        self.fits("the points", points.len() as u64 * 12)?;
-        self.fits("the distances", points.len() as u64 * 4)?;
-        self.fits("the samples", (batch * npoint) as u64 * 4)?;
+        self.guard.fits("the points", points.len() as u64 * 12)?;
+        self.guard.fits("the distances", points.len() as u64 * 4)?;
+        self.guard.fits("the samples", (batch * npoint) as u64 * 4)?;
         let params = [batch as u32, n as u32, npoint as u32, fps_block_size(n) as u32, 0, 0, 0, 0];
         let groups = (batch as u32).min(self.ctx.limits.max_compute_workgroups_per_dimension).max(1);
         self.ctx.checked(|| {
@@ -182,10 +165,10 @@ impl GpuSamplingOps {
         if centres.is_empty() {
             return Ok(Vec::new());
         }
-        self.fits("the points", points.len() as u64 * 12)?;
-        self.fits("the centres", centres.len() as u64 * 12)?;
+        self.guard.fits("the points", points.len() as u64 * 12)?;
+        self.guard.fits("the centres", centres.len() as u64 * 12)?;
         let out_len = centres.len() * nsample;
-        self.fits("the groups", out_len as u64 * 4)?;
+        self.guard.fits("the groups", out_len as u64 * 4)?;
         let (min_r2, max_r2) = (min_radius * min_radius, max_radius * max_radius);
         let params =
             [batch as u32, n as u32, m as u32, nsample as u32, min_r2.to_bits(), max_r2.to_bits(), 0, centres.len() as u32];
@@ -203,9 +186,9 @@ impl GpuSamplingOps {
         if unknown.is_empty() {
             return Ok((Vec::new(), Vec::new()));
         }
-        self.fits("the unknown points", unknown.len() as u64 * 12)?;
-        self.fits("the known points", known.len() as u64 * 12)?;
-        self.fits("the neighbours", unknown.len() as u64 * 24)?;
+        self.guard.fits("the unknown points", unknown.len() as u64 * 12)?;
+        self.guard.fits("the known points", known.len() as u64 * 12)?;
+        self.guard.fits("the neighbours", unknown.len() as u64 * 24)?;
         let params = [batch as u32, n as u32, m as u32, 0, unknown.len() as u32, 0, 0, 0];
         let flat = self.ctx.checked(|| {
             let mut b = self.bufs.lock().unwrap_or_else(|e| e.into_inner());
@@ -273,7 +256,7 @@ fn answer<T>(
     match gpu {
         Ok(v) => Ok(v),
         Err(SamplingGpuError::Input(e)) => Err(e),
-        Err(SamplingGpuError::Gpu(e)) => ops.fall_back(what, &e, cpu),
+        Err(SamplingGpuError::Gpu(e)) => ops.guard.fall_back(&ops.ctx, what, &e, cpu),
     }
 }
 
