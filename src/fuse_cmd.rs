@@ -226,17 +226,7 @@ fn load(ctx: &Ctx, id: &str) -> Result<Loaded> {
     };
     let right_size = root.right_size(id)?;
 
-    let lidar_path = ctx.args.inputs.lidar.join(format!("{id}.txt"));
-    let lidar_missing = !lidar_path.exists();
-    let objects = if lidar_missing { Vec::new() } else { kitti::read_objects(&lidar_path, ScoreColumn::Required)? };
-    let mut lidar = Vec::with_capacity(objects.len());
-    let mut det_obj = Vec::with_capacity(objects.len());
-    for (k, o) in objects.iter().enumerate() {
-        if let Some(d) = o.det3d(&calib) {
-            lidar.push(d);
-            det_obj.push(k);
-        }
-    }
+    let LidarFrame { objects, lidar, det_obj, missing: lidar_missing } = read_lidar(&ctx.args.inputs.lidar, id, &calib)?;
     let left = ctx.left.frame(id)?;
     let right = match ctx.right {
         Some(r) => r.frame(id)?,
@@ -299,6 +289,30 @@ pub(crate) fn fill_min_max(cfg: &mut FusionConfig, ctx_ids: &[String], lidar_dir
         }
     }
     Ok(notes)
+}
+
+/// One frame of the LiDAR detector's result file: its lines, and the boxes of our classes as
+/// detections with the line each came from. A missing file is a frame without detections.
+pub struct LidarFrame {
+    pub objects: Vec<Object>,
+    pub lidar: Vec<Det3d>,
+    /// `lidar[i]` came from `objects[det_obj[i]]`.
+    pub det_obj: Vec<usize>,
+    pub missing: bool,
+}
+
+pub fn read_lidar(dir: &Path, id: &str, calib: &Calib) -> Result<LidarFrame> {
+    let path = dir.join(format!("{id}.txt"));
+    let missing = !path.exists();
+    let objects = if missing { Vec::new() } else { kitti::read_objects(&path, ScoreColumn::Required)? };
+    let (mut lidar, mut det_obj) = (Vec::with_capacity(objects.len()), Vec::with_capacity(objects.len()));
+    for (k, o) in objects.iter().enumerate() {
+        if let Some(d) = o.det3d(calib) {
+            lidar.push(d);
+            det_obj.push(k);
+        }
+    }
+    Ok(LidarFrame { objects, lidar, det_obj, missing })
 }
 
 pub fn run(args: Args) -> Result<()> {

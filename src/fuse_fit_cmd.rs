@@ -13,7 +13,7 @@ use fusion::config::FusionConfig;
 use fusion::pipeline::{lidar_evidence, FrameInput};
 use fusion::point_ops::CpuPointOps;
 use fusion::score_model::{target, FitOptions, GtObject, Sample, ScoreModel};
-use kitti::{KittiRoot, ScoreColumn};
+use kitti::KittiRoot;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -94,16 +94,7 @@ pub fn run(args: Args) -> Result<()> {
             .labels(id)?
             .with_context(|| format!("{}: no label file: fuse-fit needs a labelled split", root.path("label_2", id, "txt").display()))?;
         let gt: Vec<GtObject> = labels.iter().filter_map(|o| GtObject::from_kind(&o.kind, o.box3d(&calib), o.bbox)).collect();
-        let lidar_path = args.inputs.lidar.join(format!("{id}.txt"));
-        let objects = if lidar_path.exists() { kitti::read_objects(&lidar_path, ScoreColumn::Required)? } else { Vec::new() };
-        let mut lidar = Vec::with_capacity(objects.len());
-        let mut det_obj = Vec::with_capacity(objects.len());
-        for (k, o) in objects.iter().enumerate() {
-            if let Some(d) = o.det3d(&calib) {
-                lidar.push(d);
-                det_obj.push(k);
-            }
-        }
+        let crate::fuse_cmd::LidarFrame { objects, lidar, det_obj, .. } = crate::fuse_cmd::read_lidar(&args.inputs.lidar, id, &calib)?;
         let l = left.frame(id)?.unwrap_or_default();
         let r = match &right {
             Some(r) => Some(r.frame(id)?.unwrap_or_default()),
