@@ -4,25 +4,14 @@ mod common;
 
 use fusion::point_ops::{CpuPointOps, PointOps};
 use geometry::{Box2d, Box3d};
-use gpu::{GpuContext, GpuPointOps};
+use gpu::GpuPointOps;
 use rand::{Rng, SeedableRng};
 use std::sync::OnceLock;
 
-/// The device, or: in CI a loud failure, elsewhere a printed skip.
+/// The kernels on the test process's GPU, or `None` where a skip is allowed.
 fn gpu() -> Option<&'static GpuPointOps> {
     static OPS: OnceLock<Option<GpuPointOps>> = OnceLock::new();
-    OPS.get_or_init(|| match GpuContext::new() {
-        Ok(ctx) => {
-            eprintln!("GPU: {}", ctx.describe());
-            Some(GpuPointOps::new(ctx))
-        }
-        Err(e) if testdata::in_ci() => panic!("CI must run the GPU tests on a Vulkan driver: {e}"),
-        Err(e) => {
-            eprintln!("SKIPPED (no usable GPU here, and not CI): {e}");
-            None
-        }
-    })
-    .as_ref()
+    OPS.get_or_init(|| common::gpu_context().map(GpuPointOps::new)).as_ref()
 }
 
 fn roots() -> Vec<kitti::KittiRoot> {

@@ -5,25 +5,14 @@ mod common;
 
 use fusion::point_ops::{CpuPointOps, PointOps};
 use fusion::sampling::{CpuSamplingOps, SamplingError, SamplingOps};
-use gpu::{GpuContext, GpuSamplingOps, SamplingGpuError};
+use gpu::{GpuSamplingOps, SamplingGpuError};
 use rand::{Rng, SeedableRng};
 use std::sync::OnceLock;
 
-/// The device, or: in CI a loud failure, elsewhere a printed skip.
+/// The kernels on the test process's GPU, or `None` where a skip is allowed.
 fn gpu() -> Option<&'static GpuSamplingOps> {
     static OPS: OnceLock<Option<GpuSamplingOps>> = OnceLock::new();
-    OPS.get_or_init(|| match GpuContext::new() {
-        Ok(ctx) => {
-            eprintln!("GPU: {}", ctx.describe());
-            Some(GpuSamplingOps::new(ctx))
-        }
-        Err(e) if testdata::in_ci() => panic!("CI must run the GPU tests on a Vulkan driver: {e}"),
-        Err(e) => {
-            eprintln!("SKIPPED (no usable GPU here, and not CI): {e}");
-            None
-        }
-    })
-    .as_ref()
+    OPS.get_or_init(|| common::gpu_context().map(GpuSamplingOps::new)).as_ref()
 }
 
 fn bits(d: &[[f32; 3]]) -> Vec<[u32; 3]> {

@@ -16,3 +16,21 @@ pub fn gt_inputs(labels: &[kitti::Object], calib: &Calib, size: ImageSize) -> (V
     }
     (pairs, boxes)
 }
+
+/// The test process's GPU context, or: in CI a loud failure, elsewhere a printed skip.
+#[allow(dead_code)]
+pub fn gpu_context() -> Option<std::sync::Arc<gpu::GpuContext>> {
+    static CTX: std::sync::OnceLock<Option<std::sync::Arc<gpu::GpuContext>>> = std::sync::OnceLock::new();
+    CTX.get_or_init(|| match gpu::GpuContext::new() {
+        Ok(ctx) => {
+            eprintln!("GPU: {}", ctx.describe());
+            Some(ctx)
+        }
+        Err(e) if testdata::in_ci() => panic!("CI must run the GPU tests on a Vulkan driver: {e}"),
+        Err(e) => {
+            eprintln!("SKIPPED (no usable GPU here, and not CI): {e}");
+            None
+        }
+    })
+    .clone()
+}
