@@ -53,10 +53,14 @@ fn gpu_and_cpu_kernels_give_identical_fused_results() {
         eprintln!("SKIPPED the GPU half: no usable GPU here (and not CI)");
         return;
     }
-    let g = fuse(d.path(), "out_gpu", "gpu", &[]);
-    assert!(g.status.success(), "{}", String::from_utf8_lossy(&g.stderr));
-    assert!(String::from_utf8_lossy(&g.stderr).contains("point kernels on"));
+    // The default device (`auto`) as users run it: on the GPU, and no call answered by the CPU twin.
+    let g = fuse(d.path(), "out_gpu", "auto", &[]);
+    let err = String::from_utf8_lossy(&g.stderr);
+    assert!(g.status.success(), "{err}");
+    assert!(err.contains("point kernels on") && !err.contains("notice"), "{err}");
     assert_eq!(std::fs::read_to_string(d.path().join("out_gpu/000107.txt")).unwrap(), fused);
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.path().join("out_gpu/summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["point_kernel_cpu_fallbacks"], 0, "the GPU kernels fell back to the CPU");
 }
 
 #[test]
