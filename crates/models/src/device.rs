@@ -36,7 +36,8 @@ pub fn guarded<T>(stage: &str, device: &Device, f: impl FnOnce() -> Result<T, Er
                 .map(String::as_str)
                 .or_else(|| payload.downcast_ref::<&str>().copied())
                 .unwrap_or("(no message)");
-            Err(Error::Backend(format!("{stage} on {device:?} failed: {msg}")))
+            let on = if *device == Device::flex() { "the CPU (flex)" } else { "the GPU (wgpu)" };
+            Err(Error::Backend(format!("{stage} on {on} failed: {msg}")))
         }
     }
 }
