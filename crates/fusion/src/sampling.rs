@@ -13,7 +13,8 @@
 //! `k = t, t + T, t + 2T, ...` and keeps its first strict maximum; then a tree reduction
 //! (`h = T/2, T/4, ..., 1`: slot `s < h` merges slot `s + h`) keeps the slot `s` candidate unless
 //! slot `s + h` is strictly larger. [`fps_block_size`] and [`CpuSamplingOps`] reproduce that
-//! order. mmcv's "skip points with `mag <= 1e-3`" test is commented out in that kernel, so every
+//! order. `npoint` may exceed the cloud's size: once every distinct point is chosen all
+//! distances are 0, and the reduction returns index 0 for every further step. mmcv's "skip points with `mag <= 1e-3`" test is commented out in that kernel, so every
 //! point takes part here too.
 //!
 //! **Ball query** (`ball_query_cuda_kernel.cuh`; output zero-filled in `mmcv/ops/ball_query.py`):
@@ -168,7 +169,10 @@ pub fn check_coords(what: &'static str, pts: &[[f32; 3]]) -> Result<(), Sampling
 /// Checks of [`SamplingOps::furthest_point_sample`]'s inputs; returns `n` per batch element.
 pub fn check_fps(points: &[[f32; 3]], batch: usize, npoint: usize) -> Result<usize, SamplingError> {
     let n = per_batch("points", points.len(), batch)?;
-    if npoint > n && batch > 0 {
+    // More samples than points is mmcv's behaviour too (the released box net asks 32 of as few
+    // as 16): once every point is chosen all distances are 0 and index 0 repeats. Only an empty
+    // cloud has nothing to sample.
+    if n == 0 && npoint > 0 && batch > 0 {
         return Err(SamplingError::TooManySamples { npoint, n });
     }
     if n > u32::MAX as usize || batch.checked_mul(npoint).is_none() {

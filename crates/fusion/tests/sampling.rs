@@ -132,7 +132,9 @@ fn three_nn_squared_distances_and_tie_order() {
 fn bad_inputs_are_errors_and_empty_inputs_are_empty() {
     let ops = CpuSamplingOps;
     let pts = xs(&[0.0, 1.0, 2.0, 3.0]);
-    assert_eq!(ops.furthest_point_sample(&pts, 1, 5), Err(SamplingError::TooManySamples { npoint: 5, n: 4 }));
+    // More samples than points (mmcv allows it): the tie of 1 and 2 goes to 2 (the block's
+    // reduction), then every distance is 0 and index 0 repeats.
+    assert_eq!(ops.furthest_point_sample(&pts, 1, 7).unwrap(), vec![0, 3, 2, 1, 0, 0, 0]);
     assert!(matches!(ops.furthest_point_sample(&[], 1, 1), Err(SamplingError::TooManySamples { .. })));
     assert!(matches!(ops.furthest_point_sample(&pts, 3, 1), Err(SamplingError::Shape { .. })));
     assert!(matches!(ops.furthest_point_sample(&pts, 0, 1), Err(SamplingError::Shape { .. })));
@@ -153,6 +155,6 @@ fn bad_inputs_are_errors_and_empty_inputs_are_empty() {
     assert_eq!(ops.ball_query(&[], &pts, 1, 0.0, 1.0, 2), Ok(vec![0; 8]));
     assert_eq!(ops.three_nn(&[], &pts, 1), Ok((vec![], vec![])));
     // Errors name the problem.
-    let e = ops.furthest_point_sample(&pts, 1, 5).unwrap_err().to_string();
-    assert!(e.contains("5 points from 4"), "{e}");
+    let e = ops.furthest_point_sample(&[], 1, 5).unwrap_err().to_string();
+    assert!(e.contains("5 points from 0"), "{e}");
 }

@@ -127,6 +127,9 @@ fn gpu_equals_cpu_on_random_clouds_with_duplicates() {
         let npoint = n.min(64);
         let idx = same_fps(g, &pts, batch, npoint, &what);
         same_fps(g, &pts, batch, n.min(1100), &format!("{what}, npoint = N"));
+        // More samples than points, as the released box net asks (32 of 16): index 0 repeats.
+        let over = same_fps(g, &pts, batch, n + 7, &format!("{what}, npoint = N + 7"));
+        assert!(over.chunks(n + 7).all(|c| c[n..].iter().all(|&i| i == 0)), "{what}: {over:?}");
         let centres = gather(&pts, n, &idx, npoint);
         for (r0, r1, ns) in [(0.0, 0.5, 8), (0.5, 1.0, 300), (0.0, 1e-3, 5)] {
             same_ball(g, &pts, &centres, batch, r0, r1, ns, &format!("{what} ball {r0}-{r1}"));
