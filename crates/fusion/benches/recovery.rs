@@ -50,7 +50,7 @@ impl PointOps for NaiveOps {
 /// Localizer stand-in: the class anchor at the mean of the frustum's points.
 struct Trivial;
 impl Localizer for Trivial {
-    fn localize(&self, f: &Frustum) -> Option<Box3d> {
+    fn localize(&self, f: &Frustum) -> Result<Option<Box3d>, String> {
         let n = f.points.len() as f64;
         let (mut x, mut y, mut z) = (0.0, 0.0, 0.0);
         for p in &f.points {
@@ -59,7 +59,7 @@ impl Localizer for Trivial {
             z += p[2] as f64;
         }
         let [l, w, h] = ANCHOR_SIZES[f.class.index()];
-        Some(Box3d { x: x / n, y: y / n, z: z / n - h * 0.5, l, w, h, yaw: 0.0 })
+        Ok(Some(Box3d { x: x / n, y: y / n, z: z / n - h * 0.5, l, w, h, yaw: 0.0 }))
     }
 }
 

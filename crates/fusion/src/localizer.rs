@@ -37,12 +37,13 @@ impl Frustum<'_> {
 /// Localizes the object of a frustum proposal.
 pub trait Localizer {
     /// A 3D box (bottom centre, as [`Box3d`]) in the FRUSTUM frame, or `None` when there is no
-    /// object to localize.
-    fn localize(&self, frustum: &Frustum) -> Option<Box3d>;
+    /// object to localize. An error (a network that failed on its device, say) fails the frame:
+    /// it is never taken for "no object".
+    fn localize(&self, frustum: &Frustum) -> Result<Option<Box3d>, String>;
 
     /// All frustums of a frame at once (a network runs them as one batch); one answer each, in
     /// order. The default calls [`Localizer::localize`] on each.
-    fn localize_batch(&self, frustums: &[Frustum]) -> Vec<Option<Box3d>> {
+    fn localize_batch(&self, frustums: &[Frustum]) -> Result<Vec<Option<Box3d>>, String> {
         frustums.iter().map(|f| self.localize(f)).collect()
     }
 }
@@ -209,8 +210,15 @@ impl GeometricBaseline {
     }
 }
 
-impl Localizer for GeometricBaseline {
-    fn localize(&self, f: &Frustum) -> Option<Box3d> {
+impl GeometricBaseline {
+    /// The baseline's box in the frustum frame (it cannot fail).
+    pub fn localize(&self, f: &Frustum) -> Option<Box3d> {
         self.localize_lidar(f).map(|b| to_frustum_frame(&b, f.yaw))
+    }
+}
+
+impl Localizer for GeometricBaseline {
+    fn localize(&self, f: &Frustum) -> Result<Option<Box3d>, String> {
+        Ok(GeometricBaseline::localize(self, f))
     }
 }

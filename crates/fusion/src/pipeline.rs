@@ -83,6 +83,9 @@ pub struct FrameStats {
     pub recovered: usize,
     /// Detections output.
     pub out: usize,
+    /// Set when the localizer failed: the frame has failed (see `RecoveryStats`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub localizer_error: Option<String>,
 }
 
 /// Whether Detection Recovery ran on a frame.
@@ -386,6 +389,7 @@ fn fuse_frame_with(
         st.pairs = r.stats.pairs;
         st.frustums_kept = r.stats.frustums_kept;
         st.recovered = r.dets.len();
+        st.localizer_error = r.stats.localizer_error;
         out.extend(r.dets.into_iter().map(|det| FusedDet { det, origin: Origin::Recovered }));
     }
     st.out = out.len();

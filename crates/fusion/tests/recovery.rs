@@ -38,8 +38,8 @@ fn det(x1: f64, y1: f64, x2: f64, y2: f64, class: Class, score: f64) -> Det2d {
 /// A localizer that returns a fixed LiDAR-frame box (converted into each frustum's frame).
 struct Fixed(Option<Box3d>);
 impl Localizer for Fixed {
-    fn localize(&self, f: &Frustum) -> Option<Box3d> {
-        self.0.map(|b| to_frustum_frame(&b, f.yaw))
+    fn localize(&self, f: &Frustum) -> Result<Option<Box3d>, String> {
+        Ok(self.0.map(|b| to_frustum_frame(&b, f.yaw)))
     }
 }
 
@@ -301,10 +301,10 @@ fn p_min_is_strict() {
 fn each_frustum_carries_its_own_one_hot() {
     struct Record(std::cell::RefCell<Vec<(Class, [f32; 3], usize)>>);
     impl Localizer for Record {
-        fn localize(&self, f: &Frustum) -> Option<Box3d> {
+        fn localize(&self, f: &Frustum) -> Result<Option<Box3d>, String> {
             self.0.borrow_mut().push((f.class, f.one_hot(), f.points.len()));
             assert!(f.points.iter().all(|p| p[4] > 0.0 && p[4] <= 1.0), "mask channel in (0, 1]");
-            None
+            Ok(None)
         }
     }
     let c = rig();

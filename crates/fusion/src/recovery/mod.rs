@@ -85,6 +85,9 @@ pub struct RecoveryStats {
     pub frustums_kept: usize,
     /// Boxes that passed verification.
     pub recovered: usize,
+    /// The localizer's error, if it failed (then nothing is recovered, and the frame must be
+    /// reported as failed, not as one without recoveries).
+    pub localizer_error: Option<String>,
 }
 
 /// Where a recovered box came from.
@@ -184,7 +187,21 @@ pub fn recover(input: &RecoveryInput, cfg: &RecoveryConfig, ops: &dyn PointOps, 
     }
     stats.frustums_kept = frustums.len();
 
-    let boxes = if frustums.is_empty() { Vec::new() } else { loc.localize_batch(&frustums) };
+    let boxes = if frustums.is_empty() {
+        Vec::new()
+    } else {
+        match loc.localize_batch(&frustums) {
+            Ok(b) if b.len() == frustums.len() => b,
+            Ok(b) => {
+                stats.localizer_error = Some(format!("the localizer gave {} answers for {} frustums", b.len(), frustums.len()));
+                return RecoveryOutput { dets: Vec::new(), stats, links: Vec::new() };
+            }
+            Err(e) => {
+                stats.localizer_error = Some(e);
+                return RecoveryOutput { dets: Vec::new(), stats, links: Vec::new() };
+            }
+        }
+    };
     let mut dets = Vec::new();
     let mut links = Vec::new();
     for ((fr, b), &(n, m, class, s_rgb)) in frustums.iter().zip(boxes).zip(&meta) {
