@@ -25,6 +25,34 @@ mmcv 2.1.0's CPU kernels in mmcv/ops/csrc/pytorch/cpu/):
 * nms: torchvision.ops.nms (offset 0 only), roi_align_forward: torchvision's
   roi_align (average pooling only). Neither is on the PointPillars path.
 
+PointNet++ ops (the Frustum PointNet localizer), after mmcv 2.1.0's CUDA
+kernels in mmcv/ops/csrc/common/cuda/*_cuda_kernel.cuh (mmcv has no CPU
+kernels for them), with the semantics documented in hlcf's
+crates/fusion/src/sampling.rs. Every squared distance is computed in float32
+as ((dx*dx + dy*dy) + dz*dz), each operation rounded separately (no FMA):
+
+* furthest_point_sampling_forward: first index 0, distances start at the
+  `temp` tensor (1e10), d2 = min(d2, temp) per step, arg-max with the CUDA
+  block's tie-breaking: T = 2^floor(log(N)/log(2)) threads (at most 1024),
+  thread t scans k = t, t+T, ... keeping its first strict maximum, then the
+  tree reduction h = T/2, ..., 1 where slot s keeps its candidate unless slot
+  s+h is strictly larger. The mmcv wrapper allocates its outputs with
+  torch.cuda.*Tensor, so `patch_cpu_wrappers()` replaces
+  FurthestPointSampling.forward by the same code with CPU allocations.
+* ball_query_forward: for each centre the first `nsample` indices in index
+  order with d2 == 0 or (min_r2 <= d2 < max_r2) (radii squared in float32);
+  the first hit fills every slot, later hits overwrite slots 1, 2, ...; no hit
+  leaves the zero-filled output.
+* three_nn_forward: the 3 smallest SQUARED distances by a scan in index order
+  with strict `<` (ties: lower index first); missing neighbours (m < 3) get
+  1e40 in float32 (inf) and index 0. The wrapper takes the sqrt;
+  `patch_cpu_wrappers()` makes that sqrt the correctly rounded one (as on
+  the GPU; torch's vectorised CPU float32 sqrt can be 1 ulp off).
+* group_points_forward / _backward, gather_points_forward / _backward: plain
+  gathers and their scatter-add gradients.
+* three_interpolate_forward / _backward: out = (f[i0]*w0 + f[i1]*w1) + f[i2]*w2
+  and its scatter-add gradient.
+
 Every other name resolves to a stub that raises NotImplementedError when it is
 called, so that `import mmcv.ops` succeeds.
 """
@@ -177,7 +205,192 @@ def roi_align_forward(input, rois, output, argmax_y, argmax_x,
     output.copy_(out)
 
 
+# ------------------------------------------------------- PointNet++ ops ----
+def _sq_dist(a, b):
+    """Squared distances [.., n, m] of a [.., n, 3] and b [.., m, 3] in f32,
+    ((dx*dx + dy*dy) + dz*dz), every operation rounded separately."""
+    a = a.float()
+    b = b.float()
+    dx = a[..., :, None, 0] - b[..., None, :, 0]
+    dy = a[..., :, None, 1] - b[..., None, :, 1]
+    dz = a[..., :, None, 2] - b[..., None, :, 2]
+    return (dx * dx + dy * dy) + dz * dz
+
+
+def fps_block_size(n):
+    """mmcv's opt_n_threads: max(min(1 << int(log(n) / log(2)), 1024), 1)."""
+    import math
+    if n <= 0:
+        return 1
+    pow2 = int(math.log(n) / math.log(2.0))
+    return max(min(1 << pow2, 1024), 1)
+
+
+def _fps(xyz, temp, m):
+    """furthest_point_sampling_forward_cuda_kernel, all batch elements at
+    once: xyz [B, n, 3], temp [B, n] -> indices [B, m] int32, final temp."""
+    bsz, n = xyz.shape[:2]
+    t_cnt = fps_block_size(n)
+    pts = xyz.float()
+    temp = temp.float().clone()
+    out = torch.zeros((bsz, max(m, 0)), dtype=torch.int32)
+    if m <= 0:
+        return out, temp
+    # thread t owns k = t, t + T, ...: a [B, rows, T] grid, padded with -1
+    # (below every distance, like the kernel's initial best = -1)
+    rows = (n + t_cnt - 1) // t_cnt
+    pad = torch.full((bsz, rows * t_cnt - n), -1.0)
+    lane = torch.arange(t_cnt)
+    ar = torch.arange(bsz)
+    old = torch.zeros(bsz, dtype=torch.int64)
+    for j in range(1, m):
+        d = _sq_dist(pts[ar, old][:, None, :], pts)[:, 0, :]  # [B, n]
+        temp = torch.minimum(d, temp)
+        grid = torch.cat([temp, pad], dim=1).view(bsz, rows, t_cnt)
+        # per thread: its first strict maximum along k = t, t + T, ...
+        best = grid.max(dim=1).values  # [B, T]
+        first = (grid == best[:, None, :]).to(torch.int64).argmax(dim=1)
+        best_i = first * t_cnt + lane[None, :]
+        # tree reduction: slot s keeps its value unless slot s + h is larger
+        h = t_cnt // 2
+        while h >= 1:
+            v1, v2 = best[:, :h], best[:, h:2 * h]
+            i1, i2 = best_i[:, :h], best_i[:, h:2 * h]
+            best_i = torch.where(v2 > v1, i2, i1)
+            best = torch.maximum(v1, v2)
+            h //= 2
+        old = best_i[:, 0]
+        out[:, j] = old.to(torch.int32)
+    return out, temp
+
+
+def furthest_point_sampling_forward(points_tensor, temp_tensor, idx_tensor,
+                                    b, n, m):
+    out, t = _fps(points_tensor.detach().cpu(), temp_tensor.detach().cpu(), m)
+    idx_tensor.copy_(out)
+    temp_tensor.copy_(t)
+
+
+def ball_query_forward(new_xyz, xyz, idx, b, n, m, min_radius, max_radius,
+                       nsample):
+    min_r2 = np.float32(min_radius) * np.float32(min_radius)
+    max_r2 = np.float32(max_radius) * np.float32(max_radius)
+    d2 = _sq_dist(new_xyz.detach().cpu(), xyz.detach().cpu())  # [b, m, n]
+    hit = (d2 == 0) | ((d2 >= float(min_r2)) & (d2 < float(max_r2)))
+    # rank of each hit in index order; keep the first nsample
+    rank = torch.cumsum(hit.to(torch.int64), dim=-1) - 1
+    cnt = hit.sum(dim=-1)  # [b, m]
+    first = hit.to(torch.int64).argmax(dim=-1)  # first hit (0 if none)
+    out = first[..., None].expand(b, m, nsample).clone()
+    sel = hit & (rank < nsample)
+    bb, mm, kk = torch.nonzero(sel, as_tuple=True)
+    out[bb, mm, rank[bb, mm, kk]] = kk
+    out[cnt == 0] = 0
+    idx.copy_(out.to(torch.int32))
+
+
+def group_points_forward(points, idx, out, b, c, n, npoints, nsample):
+    # points [b, c, n], idx [b, npoints, nsample] -> out [b, c, npoints, ns]
+    il = idx.long().reshape(b, 1, npoints * nsample).expand(b, c, -1)
+    out.copy_(torch.gather(points, 2, il).view(b, c, npoints, nsample))
+
+
+def group_points_backward(grad_out, idx, grad_points, b, c, n, npoints,
+                          nsample):
+    il = idx.long().reshape(b, 1, npoints * nsample).expand(b, c, -1)
+    grad_points.scatter_add_(2, il, grad_out.reshape(b, c, -1))
+
+
+def gather_points_forward(points, idx, out, b, c, n, npoints):
+    il = idx.long().reshape(b, 1, npoints).expand(b, c, npoints)
+    out.copy_(torch.gather(points, 2, il))
+
+
+def gather_points_backward(grad_out, idx, grad_points, b, c, n, npoints):
+    il = idx.long().reshape(b, 1, npoints).expand(b, c, npoints)
+    grad_points.scatter_add_(2, il, grad_out.contiguous())
+
+
+def three_nn_forward(unknown, known, dist2, idx, b, n, m):
+    d2 = _sq_dist(unknown.detach().cpu(), known.detach().cpu())  # [b, n, m]
+    # strict-< scan in index order == stable ascending sort, first three
+    srt, order = torch.sort(d2, dim=-1, stable=True)
+    k = min(3, m)
+    best = torch.full((b, n, 3), float("inf"))  # (float)1e40
+    besti = torch.zeros((b, n, 3), dtype=torch.int64)
+    best[..., :k] = srt[..., :k]
+    besti[..., :k] = order[..., :k]
+    dist2.copy_(best)
+    idx.copy_(besti.to(torch.int32))
+
+
+def three_interpolate_forward(points, idx, weight, out, b, c, m, n):
+    il = idx.long()  # [b, n, 3]
+    g = [torch.gather(points, 2, il[:, None, :, j].expand(b, c, n))
+         for j in range(3)]
+    w = [weight[:, None, :, j] for j in range(3)]
+    out.copy_((g[0] * w[0] + g[1] * w[1]) + g[2] * w[2])
+
+
+def three_interpolate_backward(grad_out, idx, weight, grad_points, b, c, n,
+                               m):
+    il = idx.long()
+    for j in range(3):
+        grad_points.scatter_add_(
+            2, il[:, None, :, j].expand(b, c, n),
+            grad_out * weight[:, None, :, j])
+
+
+def patch_cpu_wrappers():
+    """mmcv's FurthestPointSampling.forward allocates torch.cuda tensors; the
+    same code with allocations on the input's device (call after install())."""
+    import importlib
+    # (mmcv.ops.furthest_point_sample is also the name of the function)
+    fps_mod = importlib.import_module('mmcv.ops.furthest_point_sample')
+
+    def forward(ctx, points_xyz, num_points):
+        assert points_xyz.is_contiguous()
+        B, N = points_xyz.size()[:2]
+        output = points_xyz.new_zeros((B, num_points), dtype=torch.int32)
+        temp = points_xyz.new_zeros((B, N), dtype=torch.float32).fill_(1e10)
+        fps_mod.ext_module.furthest_point_sampling_forward(
+            points_xyz, temp, output, b=B, n=N, m=num_points)
+        ctx.mark_non_differentiable(output)
+        return output
+
+    fps_mod.FurthestPointSampling.forward = staticmethod(forward)
+
+    # ThreeNN returns torch.sqrt(dist2). On the GPU that is correctly
+    # rounded; torch's vectorised CPU sqrt (float32) is not always (1 ulp
+    # off on real inputs). Same code, the sqrt taken in float64 and rounded
+    # to float32 (= the correctly rounded float32 sqrt).
+    nn_mod = importlib.import_module('mmcv.ops.three_nn')
+
+    def nn_forward(ctx, target, source):
+        target = target.contiguous()
+        source = source.contiguous()
+        B, N, _ = target.size()
+        m = source.size(1)
+        dist2 = target.new_empty(B, N, 3)
+        idx = target.new_empty(B, N, 3, dtype=torch.int32)
+        nn_mod.ext_module.three_nn_forward(target, source, dist2, idx, b=B,
+                                           n=N, m=m)
+        ctx.mark_non_differentiable(idx)
+        return torch.sqrt(dist2.double()).to(dist2.dtype), idx
+
+    nn_mod.ThreeNN.forward = staticmethod(nn_forward)
+
+
 _IMPLEMENTED = {
+    'furthest_point_sampling_forward': furthest_point_sampling_forward,
+    'ball_query_forward': ball_query_forward,
+    'group_points_forward': group_points_forward,
+    'group_points_backward': group_points_backward,
+    'gather_points_forward': gather_points_forward,
+    'gather_points_backward': gather_points_backward,
+    'three_nn_forward': three_nn_forward,
+    'three_interpolate_forward': three_interpolate_forward,
+    'three_interpolate_backward': three_interpolate_backward,
     'hard_voxelize_forward': hard_voxelize_forward,
     'dynamic_voxelize_forward': dynamic_voxelize_forward,
     'nms_rotated': nms_rotated,

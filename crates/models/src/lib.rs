@@ -3,8 +3,10 @@
 //! (`pointpillars::host`) with the same folded weights.
 //!
 //! - [`pointpillars`]: the LiDAR branch (mmdet3d PointPillars, KITTI 3 classes).
+//! - [`frustum_pointnet`]: Detection Recovery's learned localizer (the release's Frustum PointNet).
 
 pub mod device;
+pub mod frustum_pointnet;
 pub mod pointpillars;
 
 pub use device::{burn_device_on, guarded, in_guarded_stage};

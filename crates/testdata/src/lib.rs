@@ -6,6 +6,7 @@
 use std::path::PathBuf;
 
 pub mod fuzz;
+pub mod safetensors;
 
 /// The manifest folder of the package under test: read when the test runs (cargo sets it), so a
 /// build cache shared between checkouts in different places never points at another checkout.
@@ -38,4 +39,16 @@ pub fn shared(rel: &str) -> Option<PathBuf> {
     assert!(!in_ci(), "CI runs with ../shared beside the checkout, but {} is absent", p.display());
     eprintln!("NOTE: {} is absent (set HLCF_SHARED): the checks that need it are skipped", p.display());
     None
+}
+
+/// max |a - b| / max |b| over the tensor (the relative error of the whole map).
+pub fn rel_err(a: &[f32], b: &[f32]) -> (f64, f64) {
+    assert_eq!(a.len(), b.len(), "lengths differ");
+    let mut d = 0.0f64;
+    let mut m = 0.0f64;
+    for (x, y) in a.iter().zip(b) {
+        d = d.max((*x as f64 - *y as f64).abs());
+        m = m.max((*y as f64).abs());
+    }
+    (if m > 0.0 { d / m } else { d }, d)
 }

@@ -40,7 +40,7 @@ pub fn load_safetensors_bytes(net: &mut PointPillarsNet, bytes: Vec<u8>, what: &
 }
 
 /// Burn paths back to mmdet3d names for messages (BatchNorm's gamma/beta are weight/bias).
-fn torch_name(path: &str) -> String {
+pub fn torch_name(path: &str) -> String {
     if let Some(p) = path.strip_suffix(".gamma") {
         format!("{p}.weight")
     } else if let Some(p) = path.strip_suffix(".beta") {
@@ -52,6 +52,11 @@ fn torch_name(path: &str) -> String {
 
 /// Turn every gap in a load into an error naming the keys.
 pub fn check(result: &ApplyResult, what: &str) -> Result<(), Error> {
+    check_named(result, what, torch_name)
+}
+
+/// [`check`], with the model's own map from Burn paths back to the checkpoint's names.
+pub fn check_named(result: &ApplyResult, what: &str, torch_name: fn(&str) -> String) -> Result<(), Error> {
     let mut problems = Vec::new();
     if !result.missing.is_empty() {
         let keys: Vec<String> = result.missing.iter().map(|(p, _)| torch_name(p)).collect();
@@ -70,12 +75,13 @@ pub fn check(result: &ApplyResult, what: &str) -> Result<(), Error> {
             }
         });
     }
-    let unused: Vec<&String> = result.unused.iter().filter(|k| !k.ends_with(".num_batches_tracked")).collect();
+    let unused: Vec<String> =
+        result.unused.iter().filter(|k| !k.ends_with(".num_batches_tracked")).map(|k| torch_name(k)).collect();
     if !unused.is_empty() {
         problems.push(format!(
             "{} tensors in the file have no place in the model (wrong config?): {}",
             unused.len(),
-            unused.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+            unused.join(", ")
         ));
     }
     if result.applied.is_empty() && problems.is_empty() {

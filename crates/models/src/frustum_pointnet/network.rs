@@ -1,0 +1,616 @@
+//! The Burn modules of the released Frustum PointNet. Parameter paths mirror the release's
+//! state_dict keys, with one rename done at load: mmcv's `nn.Sequential` of `ConvModule`s names
+//! its entries `layer0`, `layer1`, ..., which are `Vec` indices here (`mlps.0.layer1.conv` ->
+//! `mlps.0.1.conv`; see [`super::weights`]).
+//!
+//! Layout: every per-point tensor is channels-last, `[points, channels]` with the batch folded
+//! into the rows (batch-major), so each 1x1 conv is one matrix product and the grouping of
+//! PointNet++ is a row gather. The point ops (farthest point sampling, ball query, three-NN)
+//! run on the host or the GPU through [`fusion::sampling::SamplingOps`]; their indices pick rows
+//! here. The same code runs inference (BatchNorm on running statistics) and training (on an
+//! autodiff device, BatchNorm on batch statistics, as PyTorch's `train()`).
+
+// `SA_modules` and `FP_modules` are the release's names (its state_dict keys).
+#![allow(non_snake_case)]
+
+use super::config::{FrustumPointNetConfig, SaLevel};
+use crate::Error;
+use burn::module::Module;
+use burn::nn::conv::{Conv1d, Conv1dConfig, Conv2d, Conv2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, Linear, LinearConfig};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use fusion::sampling::{three_nn_sqrt, SamplingOps};
+
+/// mmcv's `ConvModule` with a 1x1 `Conv2d` (the SA and FP MLPs): conv, BN, ReLU.
+#[derive(Module, Debug)]
+pub struct ConvBn2d {
+    pub conv: Conv2d,
+    pub bn: BatchNorm,
+}
+
+/// mmcv's `ConvModule` with a `Conv1d` of kernel 1 (`pre_seg_conv`): conv, BN, ReLU.
+#[derive(Module, Debug)]
+pub struct ConvBn1d {
+    pub conv: Conv1d,
+    pub bn: BatchNorm,
+}
+
+/// `x W^T + b` on `[rows, in]`.
+fn pointwise(x: Tensor<2>, w: Tensor<2>, b: Option<Tensor<1>>) -> Tensor<2> {
+    let y = x.matmul(w.transpose());
+    match b {
+        Some(b) => y + b.unsqueeze_dim::<2>(0),
+        None => y,
+    }
+}
+
+/// BatchNorm over the rows of `[rows, channels]`: batch statistics on an autodiff device in
+/// training mode (biased variance; the running variance gets the unbiased one, as PyTorch),
+/// running statistics otherwise.
+pub fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+    let device = x.device();
+    let gamma = bn.gamma.val().unsqueeze_dim::<2>(0);
+    let beta = bn.beta.val().unsqueeze_dim::<2>(0);
+    if device.is_autodiff() && bn.training.is_enabled() {
+        // In blocks of about sqrt(rows) rows: every long sum (the statistics, and in the
+        // backward the broadcasts' reductions) becomes a two-level one, so f32 rounding stays
+        // small (PyTorch accumulates them in f64 on the CPU; one flat f32 sum of 8192 rows was
+        // already 3e-4 off).
+        let [m, c] = x.dims();
+        let k = block_rows(m);
+        let x = x.reshape([m / k, k, c]);
+        let mean = x.clone().mean_dim(1).mean_dim(0);
+        let centred = x - mean.clone();
+        let var = centred.clone().powi_scalar(2).mean_dim(1).mean_dim(0);
+        let (gamma, beta) = (gamma.unsqueeze_dim::<3>(0), beta.unsqueeze_dim::<3>(0));
+        let y = (centred / var.clone().add_scalar(bn.epsilon).sqrt() * gamma + beta).reshape([m, c]);
+        let unbiased = if m > 1 { var.detach().mul_scalar(m as f64 / (m - 1) as f64) } else { var.detach() };
+        let mom = bn.momentum;
+        let rm = bn.running_mean.value_sync().to_device(&device);
+        let rv = bn.running_var.value_sync().to_device(&device);
+        bn.running_mean.update((rm.mul_scalar(1.0 - mom) + mean.detach().reshape([c]).mul_scalar(mom)).detach());
+        bn.running_var.update((rv.mul_scalar(1.0 - mom) + unbiased.reshape([c]).mul_scalar(mom)).detach());
+        y
+    } else {
+        let rm = bn.running_mean.value().to_device(&device).unsqueeze_dim::<2>(0);
+        let rv = bn.running_var.value().to_device(&device).unsqueeze_dim::<2>(0);
+        (x - rm) / rv.add_scalar(bn.epsilon).sqrt() * gamma + beta
+    }
+}
+
+/// The largest divisor of `m` not above sqrt(m): rows per block of a two-level reduction.
+fn block_rows(m: usize) -> usize {
+    let target = ((m as f64).sqrt() as usize).max(1);
+    (1..=target).rev().find(|k| m % k == 0).unwrap_or(1)
+}
+
+impl ConvBn2d {
+    fn new(cin: usize, cout: usize, bias: bool, cfg: &FrustumPointNetConfig, device: &Device) -> Self {
+        ConvBn2d { conv: Conv2dConfig::new([cin, cout], [1, 1]).with_bias(bias).init(device), bn: bn(cout, cfg, device) }
+    }
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let [o, i, _, _] = self.conv.weight.dims();
+        let w = self.conv.weight.val().reshape([o, i]);
+        relu(batch_norm_rows(&self.bn, pointwise(x, w, self.conv.bias.as_ref().map(|b| b.val()))))
+    }
+}
+
+impl ConvBn1d {
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        relu(batch_norm_rows(&self.bn, conv1(&self.conv, x)))
+    }
+}
+
+/// A kernel-1 `Conv1d` on `[rows, in]`.
+fn conv1(conv: &Conv1d, x: Tensor<2>) -> Tensor<2> {
+    let [o, i, _] = conv.weight.dims();
+    pointwise(x, conv.weight.val().reshape([o, i]), conv.bias.as_ref().map(|b| b.val()))
+}
+
+fn bn(c: usize, cfg: &FrustumPointNetConfig, device: &Device) -> BatchNorm {
+    BatchNormConfig::new(c).with_epsilon(cfg.norm_eps).with_momentum(cfg.norm_momentum).init(device)
+}
+
+fn mlp(cin: usize, widths: &[usize], bias: bool, cfg: &FrustumPointNetConfig, device: &Device) -> Vec<ConvBn2d> {
+    let mut c = cin;
+    widths
+        .iter()
+        .map(|&w| {
+            let l = ConvBn2d::new(c, w, bias, cfg, device);
+            c = w;
+            l
+        })
+        .collect()
+}
+
+fn run_mlp(layers: &[ConvBn2d], mut x: Tensor<2>) -> Tensor<2> {
+    for l in layers {
+        x = l.forward(x);
+    }
+    x
+}
+
+/// `SA_modules.i`: mmdet3d's `PointSAModuleMSG` / `PointSAModule` (one MLP per scale).
+#[derive(Module, Debug)]
+pub struct PointSa {
+    pub mlps: Vec<Vec<ConvBn2d>>,
+}
+
+/// A PointNet++ backbone: its `SA_modules`.
+#[derive(Module, Debug)]
+pub struct SaBackbone {
+    pub SA_modules: Vec<PointSa>,
+}
+
+/// `FP_modules.i`: mmdet3d's `PointFPModule`.
+#[derive(Module, Debug)]
+pub struct PointFp {
+    pub mlps: Vec<ConvBn2d>,
+}
+
+/// `seg_decode_head`: mmdet3d's `PointNet2Head`.
+#[derive(Module, Debug)]
+pub struct SegHead {
+    pub FP_modules: Vec<PointFp>,
+    pub pre_seg_conv: ConvBn1d,
+    pub dropout: Dropout,
+    pub conv_seg: Conv1d,
+}
+
+/// The release's `TNet(3, one_hot)`: the object centre from the segmented points.
+#[derive(Module, Debug)]
+pub struct TNet {
+    pub conv1: Conv1d,
+    pub conv2: Conv1d,
+    pub conv3: Conv1d,
+    pub fc1: Linear,
+    pub fc2: Linear,
+    pub fc3: Linear,
+    pub bn1: BatchNorm,
+    pub bn2: BatchNorm,
+    pub bn3: BatchNorm,
+    pub bn4: BatchNorm,
+    pub bn5: BatchNorm,
+}
+
+/// The whole localizer, named as the release's `FrustumPointNet`.
+#[derive(Module, Debug)]
+pub struct FrustumPointNetNet {
+    pub seg_backbone: SaBackbone,
+    pub seg_decode_head: SegHead,
+    pub box_estimation_backbone: SaBackbone,
+    pub tnet: TNet,
+    pub fc_layers: Vec<Linear>,
+    pub bn_layers: Vec<BatchNorm>,
+    pub output_fc: Linear,
+}
+
+/// The points of one PointNet++ level, batch-major.
+#[derive(Debug, Clone)]
+pub struct Level {
+    /// Points per batch element.
+    pub n: usize,
+    /// Coordinates on the host (the point ops read them) and on the device; `None` after a
+    /// group-all level (mmcv's `GroupAll` has no output xyz).
+    pub xyz: Option<(Vec<[f32; 3]>, Tensor<2>)>,
+    /// `[batch * n, C]`, `None` for a level without features.
+    pub feats: Option<Tensor<2>>,
+    /// The farthest point sampling indices that chose this level's points (into the previous
+    /// level, per batch element), batch-major.
+    pub fps: Vec<u32>,
+}
+
+/// Largest grouped map built at once at inference (see [`PointSa::forward`]).
+pub const GROUP_BYTES: usize = 64 << 20;
+
+fn rows(idx: &[u32], per: usize, n: usize, device: &Device) -> Tensor<1, Int> {
+    // index i of batch element b = i / per points into rows b * n + idx
+    let v: Vec<i64> = idx.iter().enumerate().map(|(i, &k)| ((i / per) * n + k as usize) as i64).collect();
+    Tensor::from_data(TensorData::new(v, [idx.len()]), device)
+}
+
+fn sampling(what: &str, e: impl std::fmt::Display) -> Error {
+    Error::Backend(format!("{what}: {e}"))
+}
+
+impl PointSa {
+    /// One set-abstraction level on `input` (`batch` elements).
+    pub fn forward(&self, cfg: &SaLevel, input: &Level, batch: usize, ops: &dyn SamplingOps) -> Result<Level, Error> {
+        let Some((xyz, xyz_t)) = &input.xyz else {
+            return Err(Error::Config("a set-abstraction level after a group-all level".into()));
+        };
+        let device = xyz_t.device();
+        let n = input.n;
+        let Some(np) = cfg.npoint else {
+            // GroupAll: the raw xyz (not centred) before the features, all points in one group.
+            let x = match &input.feats {
+                Some(f) => Tensor::cat(vec![xyz_t.clone(), f.clone()], 1),
+                None => xyz_t.clone(),
+            };
+            let y = run_mlp(&self.mlps[0], x);
+            let c = y.dims()[1];
+            let y = y.reshape([batch, n, c]).max_dim(1).reshape([batch, c]);
+            return Ok(Level { n: 1, xyz: None, feats: Some(y), fps: Vec::new() });
+        };
+        let fps = ops.furthest_point_sample(xyz, batch, np).map_err(|e| sampling("farthest point sampling", e))?;
+        let new_xyz: Vec<[f32; 3]> = fps.iter().enumerate().map(|(i, &k)| xyz[(i / np) * n + k as usize]).collect();
+        let new_xyz_t = xyz_t.clone().select(0, rows(&fps, np, n, &device));
+        let mut outs = Vec::with_capacity(cfg.scales.len());
+        for (scale, layers) in cfg.scales.iter().zip(&self.mlps) {
+            let ns = scale.nsample;
+            let idx = ops
+                .ball_query(xyz, &new_xyz, batch, 0.0, scale.radius, ns)
+                .map_err(|e| sampling("ball query", e))?;
+            // The grouped maps are the network's largest tensors (release: 128 centres x 128
+            // samples x 128 channels per frustum). At inference, frustums go through in chunks
+            // that keep each map under GROUP_BYTES (lavapipe binds at most 128 MiB); BatchNorm
+            // on running statistics makes that exact. Training (batch statistics) takes the
+            // whole batch at once.
+            let widest = scale.mlp.iter().copied().max().unwrap_or(1).max(3 + input.feats.as_ref().map_or(0, |f| f.dims()[1]));
+            let per_frustum = np * ns * widest * 4;
+            let chunk = if device.is_autodiff() { batch } else { (GROUP_BYTES / per_frustum.max(1)).clamp(1, batch) };
+            let mut pooled = Vec::new();
+            for b0 in (0..batch).step_by(chunk) {
+                let nb = chunk.min(batch - b0);
+                let part = &idx[b0 * np * ns..(b0 + nb) * np * ns];
+                let global: Vec<i64> =
+                    part.iter().enumerate().map(|(i, &k)| ((b0 + i / (np * ns)) * n + k as usize) as i64).collect();
+                let gather = Tensor::<1, Int>::from_data(TensorData::new(global, [nb * np * ns]), &device);
+                // QueryAndGroup: xyz relative to the centre, then the features
+                let grouped = xyz_t.clone().select(0, gather.clone()).reshape([nb * np, ns, 3]);
+                let centres = new_xyz_t.clone().narrow(0, b0 * np, nb * np).reshape([nb * np, 1, 3]);
+                let diff = (grouped - centres).reshape([nb * np * ns, 3]);
+                let x = match &input.feats {
+                    Some(f) => Tensor::cat(vec![diff, f.clone().select(0, gather)], 1),
+                    None => diff,
+                };
+                let y = run_mlp(layers, x);
+                let c = y.dims()[1];
+                pooled.push(y.reshape([nb * np, ns, c]).max_dim(1).reshape([nb * np, c]));
+            }
+            outs.push(if pooled.len() == 1 { pooled.pop().expect("one chunk") } else { Tensor::cat(pooled, 0) });
+        }
+        Ok(Level { n: np, xyz: Some((new_xyz, new_xyz_t)), feats: Some(Tensor::cat(outs, 1)), fps })
+    }
+}
+
+impl PointFp {
+    /// Propagate `source_feats` (on `source`'s points) to `target`'s points.
+    pub fn forward(
+        &self,
+        target: &Level,
+        source: &Level,
+        source_feats: Tensor<2>,
+        target_feats: Option<Tensor<2>>,
+        batch: usize,
+        ops: &dyn SamplingOps,
+    ) -> Result<Tensor<2>, Error> {
+        let Some((txyz, txyz_t)) = &target.xyz else {
+            return Err(Error::Config("feature propagation to a level without xyz".into()));
+        };
+        let device = txyz_t.device();
+        let n = target.n;
+        let c = source_feats.dims()[1];
+        let interpolated = match &source.xyz {
+            // after GroupAll: the one feature vector, repeated
+            None => source_feats.reshape([batch, 1, c]).repeat_dim(1, n).reshape([batch * n, c]),
+            Some((sxyz, _)) => {
+                let (d2, idx) = ops.three_nn(txyz, sxyz, batch).map_err(|e| sampling("three nearest neighbours", e))?;
+                // mmdet3d: w = (1 / (d + 1e-8)) / sum, d the (square-rooted) distance, in f32
+                let mut w = Vec::with_capacity(3 * d2.len());
+                for d in three_nn_sqrt(&d2) {
+                    let r = d.map(|v| 1.0f32 / (v + 1e-8));
+                    let norm = r[0] + r[1] + r[2];
+                    w.extend(r.map(|v| v / norm));
+                }
+                let w = Tensor::<2>::from_data(TensorData::new(w, [batch * n, 3]), &device);
+                let mut acc: Option<Tensor<2>> = None;
+                for k in 0..3 {
+                    let col: Vec<u32> = idx.iter().map(|i| i[k]).collect();
+                    let f = source_feats.clone().select(0, rows(&col, n, source.n, &device));
+                    let term = f * w.clone().narrow(1, k, 1);
+                    acc = Some(match acc {
+                        None => term,
+                        Some(a) => a + term,
+                    });
+                }
+                acc.expect("three terms")
+            }
+        };
+        let x = match target_feats {
+            Some(t) => Tensor::cat(vec![interpolated, t], 1),
+            None => interpolated,
+        };
+        Ok(run_mlp(&self.mlps, x))
+    }
+}
+
+impl SaBackbone {
+    fn init(levels: &[SaLevel], in_features: usize, bias: bool, cfg: &FrustumPointNetConfig, device: &Device) -> Self {
+        let mut c = in_features;
+        let mut sa = Vec::new();
+        for lv in levels {
+            sa.push(PointSa { mlps: lv.scales.iter().map(|s| mlp(c + 3, &s.mlp, bias, cfg, device)).collect() });
+            c = lv.out_channels();
+        }
+        SaBackbone { SA_modules: sa }
+    }
+
+    /// All levels, the input first.
+    pub fn forward(&self, cfg: &[SaLevel], input: Level, batch: usize, ops: &dyn SamplingOps) -> Result<Vec<Level>, Error> {
+        let mut levels = vec![input];
+        for (sa, lv) in self.SA_modules.iter().zip(cfg) {
+            let next = sa.forward(lv, levels.last().expect("input level"), batch, ops)?;
+            levels.push(next);
+        }
+        Ok(levels)
+    }
+}
+
+impl TNet {
+    /// `[batch * s, 3]` centred object points -> `[batch, 3]` centre residual.
+    pub fn forward(&self, x: Tensor<2>, batch: usize, s: usize, one_hot: Tensor<2>) -> Tensor<2> {
+        let x = relu(batch_norm_rows(&self.bn1, conv1(&self.conv1, x)));
+        let x = relu(batch_norm_rows(&self.bn2, conv1(&self.conv2, x)));
+        let x = relu(batch_norm_rows(&self.bn3, conv1(&self.conv3, x)));
+        let c = x.dims()[1];
+        let x = x.reshape([batch, s, c]).max_dim(1).reshape([batch, c]);
+        let x = Tensor::cat(vec![x, one_hot], 1);
+        let x = relu(batch_norm_rows(&self.bn4, self.fc1.forward(x)));
+        let x = relu(batch_norm_rows(&self.bn5, self.fc2.forward(x)));
+        self.fc3.forward(x)
+    }
+}
+
+/// Indices drawn at the two random steps of the release's forward (its `np.random.choice`
+/// calls). Injectable so that a parity test can replay the reference's draws.
+pub trait PointDraws {
+    /// `target` indices into a frustum of `n` points: a subset without replacement when
+    /// `n > target`, else `0..n` followed by `target - n` draws with replacement.
+    fn initial(&mut self, frustum: usize, n: usize, target: usize) -> Vec<u32>;
+    /// `s` of the frustum's predicted object points (`positives`, indices into its points),
+    /// by the same rule; never called with no positives.
+    fn object(&mut self, frustum: usize, positives: &[u32], s: usize) -> Vec<u32>;
+}
+
+/// The release's draw rule on a seeded generator: the same input gives the same draws.
+pub struct SeededDraws(rand::rngs::StdRng);
+
+impl SeededDraws {
+    pub fn new(seed: u64) -> Self {
+        use rand::SeedableRng;
+        SeededDraws(rand::rngs::StdRng::seed_from_u64(seed))
+    }
+    fn draw(&mut self, n: usize, target: usize) -> Vec<u32> {
+        use rand::Rng;
+        if n > target {
+            rand::seq::index::sample(&mut self.0, n, target).into_iter().map(|i| i as u32).collect()
+        } else {
+            (0..n as u32).chain((n..target).map(|_| self.0.random_range(0..n as u32))).collect()
+        }
+    }
+}
+
+impl PointDraws for SeededDraws {
+    fn initial(&mut self, _frustum: usize, n: usize, target: usize) -> Vec<u32> {
+        self.draw(n, target)
+    }
+    fn object(&mut self, _frustum: usize, positives: &[u32], s: usize) -> Vec<u32> {
+        self.draw(positives.len(), s).into_iter().map(|i| positives[i as usize]).collect()
+    }
+}
+
+/// The draws of a reference run, replayed.
+pub struct ReplayDraws {
+    pub initial: Vec<Vec<u32>>,
+    pub object: Vec<Vec<u32>>,
+}
+
+impl PointDraws for ReplayDraws {
+    fn initial(&mut self, frustum: usize, _n: usize, _target: usize) -> Vec<u32> {
+        self.initial[frustum].clone()
+    }
+    fn object(&mut self, frustum: usize, _positives: &[u32], _s: usize) -> Vec<u32> {
+        self.object[frustum].clone()
+    }
+}
+
+/// One batch of frustums, as the network takes it (after the first draw).
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub batch: usize,
+    /// Points per frustum.
+    pub n: usize,
+    /// `(x, y, z, intensity, L)` per point, batch-major, host copy.
+    pub points: Vec<[f32; 5]>,
+    /// Class one-hot per frustum.
+    pub one_hot: Vec<[f32; 3]>,
+}
+
+impl Batch {
+    /// The release's first draw: every frustum brought to `min(largest, max_points)` points.
+    pub fn draw(frustums: &[&[[f32; 5]]], one_hot: Vec<[f32; 3]>, max_points: usize, draws: &mut dyn PointDraws) -> Result<Batch, Error> {
+        let largest = frustums.iter().map(|f| f.len()).max().unwrap_or(0);
+        if frustums.is_empty() || frustums.iter().any(|f| f.is_empty()) {
+            return Err(Error::Config("every frustum needs at least one point".into()));
+        }
+        let n = largest.min(max_points);
+        let mut points = Vec::with_capacity(frustums.len() * n);
+        for (i, f) in frustums.iter().enumerate() {
+            let idx = draws.initial(i, f.len(), n);
+            if idx.len() != n || idx.iter().any(|&k| k as usize >= f.len()) {
+                return Err(Error::Config(format!("frustum {i}: the draw gave {} indices for {n} points of {}", idx.len(), f.len())));
+            }
+            points.extend(idx.iter().map(|&k| f[k as usize]));
+        }
+        Ok(Batch { batch: frustums.len(), n, points, one_hot })
+    }
+}
+
+/// What one forward computes (everything a parity test compares).
+#[derive(Debug, Clone)]
+pub struct Forward {
+    /// Segmentation backbone levels, the input first.
+    pub levels: Vec<Level>,
+    /// FP outputs, coarsest first.
+    pub fp: Vec<Tensor<2>>,
+    /// `[batch * n, 2]` background/object logits.
+    pub seg_logits: Tensor<2>,
+    /// Object mask (argmax of the logits; a tie is background), batch-major.
+    pub mask: Vec<bool>,
+    /// Points drawn for the box net per frustum (`s` each), indices into the frustum's points.
+    pub object_points: Vec<u32>,
+    pub s: usize,
+    pub seg_center: Tensor<2>,
+    pub tnet_center: Tensor<2>,
+    /// `[batch * s, 5]`: object points minus both centres, then their features.
+    pub box_input: Tensor<2>,
+    /// The box net's farthest point sampling per level (indices into the previous level).
+    pub box_fps: Vec<Vec<u32>>,
+    pub box_features: Tensor<2>,
+    /// `[batch, 3 + 4 * clusters + 2 * headings]` raw output of `output_fc`.
+    pub outputs: Tensor<2>,
+}
+
+fn host_f32(t: Tensor<2>) -> Result<Vec<f32>, Error> {
+    t.try_into_data()
+        .map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))?
+        .try_to_vec::<f32>().map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))
+}
+
+impl FrustumPointNetNet {
+    /// A randomly initialised network of the configured shape (weights are loaded over it).
+    pub fn init(cfg: &FrustumPointNetConfig, device: &Device) -> Self {
+        let nc = cfg.num_classes;
+        let seg_backbone = SaBackbone::init(&cfg.seg_sa, cfg.in_features, true, cfg, device);
+        let fp_in = cfg.fp_in_channels();
+        let fp = cfg.seg_fp.iter().zip(fp_in).map(|(w, cin)| PointFp { mlps: mlp(cin, w, false, cfg, device) }).collect();
+        let fp_out = cfg.seg_fp.last().and_then(|w| w.last()).copied().unwrap_or(1);
+        let seg_decode_head = SegHead {
+            FP_modules: fp,
+            pre_seg_conv: ConvBn1d {
+                conv: Conv1dConfig::new(fp_out, cfg.seg_channels, 1).init(device),
+                bn: bn(cfg.seg_channels, cfg, device),
+            },
+            dropout: DropoutConfig::new(cfg.seg_dropout).init(),
+            conv_seg: Conv1dConfig::new(cfg.seg_channels, 2, 1).init(device),
+        };
+        let box_estimation_backbone = SaBackbone::init(&cfg.box_sa, cfg.in_features, false, cfg, device);
+        let [c1, c2, c3] = cfg.tnet_convs;
+        let [f1, f2] = cfg.tnet_fcs;
+        let tnet = TNet {
+            conv1: Conv1dConfig::new(3, c1, 1).init(device),
+            conv2: Conv1dConfig::new(c1, c2, 1).init(device),
+            conv3: Conv1dConfig::new(c2, c3, 1).init(device),
+            fc1: LinearConfig::new(c3 + nc, f1).init(device),
+            fc2: LinearConfig::new(f1, f2).init(device),
+            fc3: LinearConfig::new(f2, 3).init(device),
+            bn1: bn(c1, cfg, device),
+            bn2: bn(c2, cfg, device),
+            bn3: bn(c3, cfg, device),
+            bn4: bn(f1, cfg, device),
+            bn5: bn(f2, cfg, device),
+        };
+        let mut cin = cfg.box_sa.last().map(SaLevel::out_channels).unwrap_or(0) + nc;
+        let (mut fc_layers, mut bn_layers) = (Vec::new(), Vec::new());
+        for &w in &cfg.box_fc {
+            fc_layers.push(LinearConfig::new(cin, w).init(device));
+            bn_layers.push(bn(w, cfg, device));
+            cin = w;
+        }
+        let output_fc = LinearConfig::new(cin, cfg.output_channels()).init(device);
+        FrustumPointNetNet { seg_backbone, seg_decode_head, box_estimation_backbone, tnet, fc_layers, bn_layers, output_fc }
+    }
+
+    /// The whole forward on one batch (the release's `_forward`).
+    pub fn forward(
+        &self,
+        cfg: &FrustumPointNetConfig,
+        input: &Batch,
+        draws: &mut dyn PointDraws,
+        ops: &dyn SamplingOps,
+        device: &Device,
+    ) -> Result<Forward, Error> {
+        let (b, n) = (input.batch, input.n);
+        if b == 0 || n == 0 || input.points.len() != b * n || input.one_hot.len() != b {
+            return Err(Error::Config(format!("a batch of {b} x {n} points needs {} points and {b} one-hot rows", b * n)));
+        }
+        let nf = cfg.in_features;
+        let flat: Vec<f32> = input.points.iter().flat_map(|p| p[..3 + nf].to_vec()).collect();
+        let points_t = Tensor::<2>::from_data(TensorData::new(flat, [b * n, 3 + nf]), device);
+        let nc = cfg.num_classes;
+        let one_hot: Vec<f32> = input.one_hot.iter().flat_map(|o| o[..nc].to_vec()).collect();
+        let one_hot = Tensor::<2>::from_data(TensorData::new(one_hot, [b, nc]), device);
+        let xyz: Vec<[f32; 3]> = input.points.iter().map(|p| [p[0], p[1], p[2]]).collect();
+        let xyz_t = points_t.clone().narrow(1, 0, 3);
+
+        // Segmentation: PointNet2SAMSG, then PointNet2Head with the one-hot on the global feature
+        let level0 = Level { n, xyz: Some((xyz, xyz_t.clone())), feats: Some(points_t.clone().narrow(1, 3, nf)), fps: Vec::new() };
+        let levels = self.seg_backbone.forward(&cfg.seg_sa, level0, b, ops)?;
+        let l = levels.len() - 1;
+        let top = levels[l].feats.clone().expect("SA levels have features");
+        let mut feature = Tensor::cat(vec![top, one_hot.clone()], 1);
+        let mut fp = Vec::with_capacity(l);
+        for (i, module) in self.seg_decode_head.FP_modules.iter().enumerate() {
+            let target = &levels[l - 1 - i];
+            // the head drops the input level's features (PointNet++'s segmentation layout)
+            let target_feats = if l - 1 - i == 0 { None } else { target.feats.clone() };
+            feature = module.forward(target, &levels[l - i], feature, target_feats, b, ops)?;
+            fp.push(feature.clone());
+        }
+        let head = &self.seg_decode_head;
+        let x = head.pre_seg_conv.forward(feature);
+        let seg_logits = conv1(&head.conv_seg, head.dropout.forward(x));
+
+        // Mask, its centroid, and the box net's points
+        let logits = host_f32(seg_logits.clone())?;
+        let mask: Vec<bool> = logits.chunks_exact(2).map(|c| c[1] > c[0]).collect();
+        let counts: Vec<usize> = mask.chunks_exact(n).map(|m| m.iter().filter(|&&v| v).count()).collect();
+        let mask_t = Tensor::<2>::from_data(TensorData::new(mask.iter().map(|&v| v as u8 as f32).collect::<Vec<_>>(), [b * n, 1]), device);
+        let count_t = Tensor::<2>::from_data(TensorData::new(counts.iter().map(|&c| c as f32).collect::<Vec<_>>(), [b, 1]), device);
+        let seg_center = (xyz_t.clone() * mask_t).reshape([b, n, 3]).sum_dim(1).reshape([b, 3]) / count_t.add_scalar(1e-4);
+        let most = counts.iter().copied().max().unwrap_or(0);
+        let s = most.min(cfg.max_points).max(cfg.min_seg_points);
+        let mut object_points = Vec::with_capacity(b * s);
+        for (i, m) in mask.chunks_exact(n).enumerate() {
+            let positives: Vec<u32> = (0..n as u32).filter(|&k| m[k as usize]).collect();
+            let chosen = if positives.is_empty() { vec![0; s] } else { draws.object(i, &positives, s) };
+            if chosen.len() != s || chosen.iter().any(|&k| k as usize >= n) {
+                return Err(Error::Config(format!("frustum {i}: the object draw gave {} indices for {s} of {n} points", chosen.len())));
+            }
+            object_points.extend(chosen);
+        }
+        let seg_points = points_t.select(0, rows(&object_points, s, n, device));
+        let centre_rows = |c: Tensor<2>| c.reshape([b, 1, 3]).repeat_dim(1, s).reshape([b * s, 3]);
+        let coords = seg_points.clone().narrow(1, 0, 3) - centre_rows(seg_center.clone());
+        let tnet_center = self.tnet.forward(coords.clone(), b, s, one_hot.clone());
+
+        // Box estimation: PointNet2SASSG on the points around the T-Net's centre
+        let box_xyz_t = coords - centre_rows(tnet_center.clone());
+        let box_input = Tensor::cat(vec![box_xyz_t.clone(), seg_points.narrow(1, 3, nf)], 1);
+        let box_xyz: Vec<[f32; 3]> = host_f32(box_xyz_t.clone())?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let level0 = Level { n: s, xyz: Some((box_xyz, box_xyz_t)), feats: Some(box_input.clone().narrow(1, 3, nf)), fps: Vec::new() };
+        let box_levels = self.box_estimation_backbone.forward(&cfg.box_sa, level0, b, ops)?;
+        let box_features = box_levels.last().and_then(|l| l.feats.clone()).expect("SA levels have features");
+        let mut x = Tensor::cat(vec![box_features.clone(), one_hot], 1);
+        for (fc, norm) in self.fc_layers.iter().zip(&self.bn_layers) {
+            x = relu(batch_norm_rows(norm, fc.forward(x)));
+        }
+        let outputs = self.output_fc.forward(x);
+        Ok(Forward {
+            levels,
+            fp,
+            seg_logits,
+            mask,
+            object_points,
+            s,
+            seg_center,
+            tnet_center,
+            box_input,
+            box_fps: box_levels.iter().skip(1).map(|l| l.fps.clone()).collect(),
+            box_features,
+            outputs,
+        })
+    }
+}
