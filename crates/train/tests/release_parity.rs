@@ -1,0 +1,143 @@
+//! TRAINING parity with the release: from the same initial weights, on the same fixed batch of 8
+//! real frustums (dropout off, the reference's point draws replayed), the release's loss
+//! unchanged, a training step gives PyTorch's forward, loss terms and gradients
+//! (tests/fixtures/frustum_pointnet/train_release.safetensors, written by
+//! tools/frustum_pointnet_reference/make_frustum_pointnet_fixtures.py). On Burn's CPU backend.
+
+use burn::tensor::Device;
+use fusion::sampling::CpuSamplingOps;
+use models::frustum_pointnet::weights::release_name;
+use models::frustum_pointnet::{Batch, FrustumPointNet, FrustumPointNetConfig, FrustumPointNetNet, ReplayDraws};
+use std::path::PathBuf;
+use std::sync::Arc;
+use testdata::rel_err;
+use testdata::safetensors::{read_safetensors, St};
+use train::{LossKind, OptimConfig, Targets, Trainer};
+
+/// The issue's bar: losses and weights within 1e-4 relative.
+const TOL: f64 = 1e-4;
+
+fn dir() -> PathBuf {
+    testdata::repo().join("tests/fixtures/frustum_pointnet")
+}
+
+fn release_config() -> FrustumPointNetConfig {
+    // dropout off, as the reference run
+    FrustumPointNetConfig { seg_dropout: 0.0, ..FrustumPointNetConfig::release() }
+}
+
+fn initial_net(cfg: &FrustumPointNetConfig) -> FrustumPointNetNet {
+    let model = weights_convert::Model::FrustumPointNetRelease;
+    let (bytes, _) = weights_convert::convert_to_bytes(&dir().join("release_random.pth"), &model.contract()).expect("convert");
+    let loc = FrustumPointNet::load_bytes(cfg.clone(), bytes, "release_random.pth", &Device::flex(), Arc::new(CpuSamplingOps)).expect("load");
+    loc.net().clone()
+}
+
+fn rows_u32(t: &St) -> Vec<Vec<u32>> {
+    let w = t.shape[1];
+    t.to_i64().chunks(w).map(|r| r.iter().map(|&v| v as u32).collect()).collect()
+}
+
+/// Parameters whose exact gradient is zero in training mode: the bias of a conv or linear layer
+/// followed by a BatchNorm on batch statistics (the mean subtraction cancels it). Their computed
+/// gradients are rounding noise in PyTorch and here alike.
+fn cancelled_by_batch_norm(key: &str) -> bool {
+    let conv_bias_before_bn = key.ends_with(".conv.bias") && !key.starts_with("seg_decode_head.conv_seg");
+    let tnet = ["tnet.conv1.bias", "tnet.conv2.bias", "tnet.conv3.bias", "tnet.fc1.bias", "tnet.fc2.bias"].contains(&key);
+    let fc = key.starts_with("fc_layers.") && key.ends_with(".bias");
+    conv_bias_before_bn || tnet || fc
+}
+
+/// The first training step against the release's: the training-mode forward and all eight loss
+/// terms within the issue's 1e-4, and every gradient. What is NOT claimed: the issue asks for
+/// five steps and the weights after them; see the note below.
+///
+/// Measured (this machine, flex): loss terms within 2e-6 of PyTorch's; gradients within 2e-3
+/// relative per parameter (the worst is the box net's first conv); the global norm within 7e-4.
+/// From step 2 the runs part: AdamW's first update is lr * sign(g) for EVERY element, so each
+/// element whose gradient is at rounding level (the biases below, and small real ones) moves by
+/// +-lr in a direction set by rounding; at step 2 the losses still agree to 1e-4 in total (3.6e-5)
+/// but not per term (size residual 1.4e-3), and at step 3 the segmentation masks differ, so the
+/// reference's draws cannot be replayed any more.
+#[test]
+fn the_first_adamw_step_matches_the_release() {
+    let t = read_safetensors(&dir().join("train_release.safetensors"));
+    let cfg = release_config();
+    let b = t["one_hot"].shape[0];
+    let raw: Vec<Vec<[f32; 5]>> = (0..b)
+        .map(|j| t[&format!("raw_points.{j}")].to_f32().chunks_exact(5).map(|c| [c[0], c[1], c[2], c[3], c[4]]).collect())
+        .collect();
+    let masks: Vec<Vec<i64>> = (0..b).map(|j| t[&format!("pts_semantic_mask.{j}")].to_i64()).collect();
+    let one_hot: Vec<[f32; 3]> = t["one_hot"].to_f32().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let boxes: Vec<[f32; 7]> = t["gt_bboxes_3d"].to_f32().chunks_exact(7).map(|c| c.try_into().unwrap()).collect();
+    let labels: Vec<usize> = t["gt_labels_3d"].to_i64().iter().map(|&v| v as usize).collect();
+    let frustums: Vec<&[[f32; 5]]> = raw.iter().map(|v| v.as_slice()).collect();
+
+    let mut trainer = Trainer::new(cfg.clone(), initial_net(&cfg), OptimConfig::default(), &Device::flex());
+    trainer.record_grad_norms = true;
+    let p = |k: &str| format!("step1.{k}");
+    let initial = rows_u32(&t[&p("sampled_indices")]);
+    let mut draws = ReplayDraws { initial: initial.clone(), object: rows_u32(&t[&p("seg_choice")]) };
+    let batch = Batch::draw(&frustums, one_hot.clone(), cfg.max_points, &mut draws).unwrap();
+    let seg: Vec<u8> =
+        initial.iter().enumerate().flat_map(|(j, idx)| idx.iter().map(|&k| masks[j][k as usize] as u8).collect::<Vec<_>>()).collect();
+    let targets = Targets { seg, boxes, labels };
+    let r = trainer.step(&batch, &targets, LossKind::Release, 5e-4, &mut draws, &CpuSamplingOps).expect("step");
+
+    // the training-mode forward (BatchNorm on batch statistics)
+    assert_eq!(r.forward.s, t[&p("num_seg_points")].to_i64()[0] as usize, "points drawn for the box net");
+    for (name, ours) in [("seg_center", &r.forward.seg_center), ("tnet_center", &r.forward.tnet_center), ("outputs", &r.forward.outputs)] {
+        let v = ours.clone().into_data().try_to_vec::<f32>().unwrap();
+        let (rel, abs) = rel_err(&v, &t[&p(name)].to_f32());
+        eprintln!("{name}: rel {rel:.2e} abs {abs:.2e}");
+        assert!(rel <= TOL, "{name}: relative error {rel:.2e}");
+    }
+    // the loss, term by term
+    for (name, ours) in r.terms.iter().chain(std::iter::once(&("loss_total", r.total))) {
+        let theirs = t[&p(name)].to_f32()[0];
+        let rel = ((*ours - theirs) as f64).abs() / (theirs as f64).abs().max(1e-12);
+        eprintln!("{name}: ours {ours:.6} release {theirs:.6} rel {rel:.2e}");
+        assert!(rel <= TOL, "{name}: ours {ours}, release {theirs} (rel {rel:.2e})");
+    }
+    // the gradients: the global norm, each parameter's norm, and zero where it is zero
+    const GRAD_TOL: f64 = 5e-3;
+    let theirs = t[&p("grad_norm")].to_f32()[0];
+    let rel = ((r.grad_norm - theirs) as f64).abs() / theirs as f64;
+    eprintln!("gradient norm: ours {} release {theirs} rel {rel:.2e}", r.grad_norm);
+    assert!(rel <= GRAD_TOL, "gradient norm {} vs {theirs}", r.grad_norm);
+    let mut worst = (0.0f64, String::new());
+    let (mut compared, mut cancelled) = (0, 0);
+    for (path, g) in &r.param_grad_norms {
+        let key = release_name(path);
+        let th = t.get(&format!("step1.grad_norm.{key}")).unwrap_or_else(|| panic!("{key}: no gradient in the release")).to_f32()[0];
+        if cancelled_by_batch_norm(&key) {
+            assert!(*g < 1e-3 * r.grad_norm.max(1.0) && th < 1e-3, "{key}: should be ~0, ours {g:e} release {th:e}");
+            cancelled += 1;
+            continue;
+        }
+        let rel = ((g - th) as f64).abs() / (th as f64).abs().max(1e-12);
+        if rel > worst.0 {
+            worst = (rel, key.clone());
+        }
+        compared += 1;
+    }
+    eprintln!("per-parameter gradient norms: {compared} compared, worst relative error {:.2e} ({})", worst.0, worst.1);
+    // every parameter the release has a gradient for, and no other
+    let theirs = t.keys().filter(|k| k.starts_with("step1.grad_norm.")).count();
+    assert_eq!(compared + cancelled, theirs, "{compared} compared + {cancelled} cancelled by BatchNorm");
+    assert!(worst.0 <= GRAD_TOL, "gradient of {}: relative error {:.2e}", worst.1, worst.0);
+}
+
+/// The fixed loss differs from the release's where the release is wrong: a heading just under
+/// +pi falls in bin 0 (centred at -3.14), and the release's residual target there is about 24 bin
+/// widths (not wrapped); the fixed target is the small residual across the wrap.
+#[test]
+fn the_fixed_loss_wraps_the_heading_target() {
+    let cfg = FrustumPointNetConfig::release();
+    let (cls_r, res_r) = train::loss::heading_targets(&cfg, 3.1, LossKind::Release);
+    let (cls_f, res_f) = train::loss::heading_targets(&cfg, 3.1, LossKind::Fixed);
+    assert_eq!((cls_r, cls_f), (0, 0));
+    assert!(res_r[0] > 20.0, "{res_r:?}");
+    assert!(res_f[0].abs() < 1.0, "{res_f:?}");
+    assert!(res_f.iter().all(|v| v.abs() <= 12.0 + 1e-4), "{res_f:?}");
+}
