@@ -40,11 +40,6 @@ pub fn point_ops_on(ctx: Option<&Arc<gpu::GpuContext>>) -> Box<dyn PointOps> {
     }
 }
 
-/// The point kernels for `choice`.
-pub fn point_ops(choice: DeviceChoice) -> Result<Box<dyn PointOps>> {
-    Ok(point_ops_on(gpu_context(choice, "point kernels")?.as_ref()))
-}
-
 /// The Burn device for the networks: `ctx`'s GPU (the same device as the point kernels) or
 /// flex. With `Auto`, a GPU that Burn cannot use is a notice and the CPU.
 pub fn burn_device_on(ctx: Option<&Arc<gpu::GpuContext>>, choice: DeviceChoice) -> Result<burn::tensor::Device> {
@@ -75,15 +70,40 @@ pub fn is_gpu(d: &burn::tensor::Device) -> bool {
 /// PointPillars weights as safetensors bytes: a file weights_convert wrote, or an mmdet3d `.pth`
 /// checkpoint converted in memory with the same allow-list reader, budgets and key/shape checks.
 pub fn pointpillars_weights(path: &std::path::Path, keys: Option<&std::path::Path>) -> Result<Vec<u8>> {
+    weights_bytes(path, weights_convert::Model::PointPillarsKitti3Class, keys)
+}
+
+/// A model's weights as safetensors bytes (see [`pointpillars_weights`]).
+pub fn weights_bytes(path: &std::path::Path, model: weights_convert::Model, keys: Option<&std::path::Path>) -> Result<Vec<u8>> {
     let is_pth = path.extension().is_some_and(|e| e == "pth" || e == "pt");
     if !is_pth {
         return std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: cannot read weights: {e}", path.display()));
     }
-    let model = weights_convert::Model::PointPillarsKitti3Class;
     let contract = match keys {
         Some(k) => model.contract_from_file(k).map_err(|e| anyhow::anyhow!("{e}"))?,
         None => model.contract(),
     };
     let (bytes, _) = weights_convert::convert_to_bytes(path, &contract).map_err(|e| anyhow::anyhow!("{e}"))?;
     Ok(bytes)
+}
+
+/// The Frustum PointNet localizer from `path` (safetensors, or the release's `.pth` converted in
+/// memory), on `ctx`'s GPU with the GPU point ops, or on the CPU with their CPU twin.
+pub fn frustum_localizer(
+    path: &std::path::Path,
+    ctx: Option<&Arc<gpu::GpuContext>>,
+    choice: DeviceChoice,
+) -> Result<models::frustum_pointnet::FrustumPointNet> {
+    use models::frustum_pointnet::{FrustumPointNet, FrustumPointNetConfig};
+    let bytes = weights_bytes(path, weights_convert::Model::FrustumPointNetRelease, None)?;
+    let device = burn_device_on(ctx, choice)?;
+    let ops: Arc<dyn fusion::sampling::SamplingOps + Send + Sync> = match ctx.filter(|_| is_gpu(&device)) {
+        Some(ctx) => Arc::new(gpu::GpuSamplingOps::new(ctx.clone())),
+        None => Arc::new(fusion::sampling::CpuSamplingOps),
+    };
+    let what = path.display().to_string();
+    let loc = FrustumPointNet::load_bytes(FrustumPointNetConfig::release(), bytes, &what, &device, ops)
+        .map_err(|e| crate::panics::with_quiet(e.into()))?;
+    eprintln!("localizer: Frustum PointNet ({what}) on {}", if is_gpu(&device) { "the GPU (wgpu)" } else { "the CPU (flex)" });
+    Ok(loc)
 }

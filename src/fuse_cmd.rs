@@ -21,7 +21,7 @@
 
 use anyhow::{bail, Context, Result};
 use fusion::config::{FusionConfig, ScoreMap};
-use fusion::localizer::GeometricBaseline;
+use fusion::localizer::{GeometricBaseline, Localizer};
 use fusion::pipeline::{fuse_frame, fuse_frame_scored, FrameInput, FrameStats, Origin};
 use geometry::{Calib, Det2d, Det3d, ImageSize, View};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -116,6 +116,11 @@ pub struct Args {
     /// Fuse frames the score model was fitted on anyway (its scores there are optimistic).
     #[arg(long, requires = "score_model")]
     allow_fit_frames: bool,
+    /// Detection Recovery's localizer: Frustum PointNet weights (safetensors from
+    /// `weights_convert --model frustum-pointnet-release`, or the release's `.pth`, converted in
+    /// memory). It runs on `--device`. Without it, the paper's geometric RGB baseline.
+    #[arg(long)]
+    localizer: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -357,8 +362,18 @@ pub fn run(args: Args) -> Result<()> {
     let ctx = Ctx { root: &root, args: &args, cfg: &cfg, left: &left, right: right.as_ref(), model: model.as_ref() };
     // The kernels only run for recovery; don't open a GPU for frames that cannot recover.
     let recovers = args.inputs.rgb_right.is_some() && cfg.modules.recovery;
-    let ops = crate::device::point_ops(if recovers { args.device } else { crate::device::DeviceChoice::Cpu })?;
-    let loc = GeometricBaseline::default();
+    let gpu = crate::device::gpu_context(if recovers { args.device } else { crate::device::DeviceChoice::Cpu }, "point kernels")?;
+    let ops = crate::device::point_ops_on(gpu.as_ref());
+    let loc: Box<dyn Localizer> = match &args.localizer {
+        Some(p) if recovers => Box::new(crate::device::frustum_localizer(p, gpu.as_ref(), args.device)?),
+        Some(_) => {
+            let n = "--localizer: Detection Recovery does not run (it needs --rgb-right and modules.recovery), so the localizer is not loaded".to_string();
+            eprintln!("notice: {n}");
+            notices.push(n);
+            Box::new(GeometricBaseline::default())
+        }
+        None => Box::new(GeometricBaseline::default()),
+    };
 
     let pb = ProgressBar::new(ids.len() as u64);
     pb.set_style(
@@ -399,9 +414,12 @@ pub fn run(args: Args) -> Result<()> {
                 points: fr.points.as_deref(),
             };
             let out = match ctx.model {
-                Some(m) => fuse_frame_scored(&input, &cfg, m, ops.as_ref(), &loc),
-                None => fuse_frame(&input, &cfg, ops.as_ref(), &loc),
+                Some(m) => fuse_frame_scored(&input, &cfg, m, ops.as_ref(), loc.as_ref()),
+                None => fuse_frame(&input, &cfg, ops.as_ref(), loc.as_ref()),
             };
+            if let Some(e) = &out.stats.localizer_error {
+                anyhow::bail!("localizer: {e}");
+            }
             let objects: Vec<Object> = out
                 .dets
                 .iter()
@@ -460,6 +478,10 @@ pub fn run(args: Args) -> Result<()> {
         "notices": notices,
         "config": cfg.to_toml_string(),
         "score_model": args.score_model.as_ref().map(|p| p.display().to_string()),
+        "localizer": match &args.localizer {
+            Some(p) if recovers => format!("frustum_pointnet:{}", p.display()),
+            _ => "geometric_baseline".to_string(),
+        },
         "per_frame": per_frame,
     });
     let summary_path = args.out.join("summary.json");

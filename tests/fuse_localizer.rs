@@ -1,0 +1,84 @@
+//! `hlcf fuse --localizer`: Detection Recovery with the Frustum PointNet, on the CLI's own path
+//! (the release's .pth converted in memory, the device it picks), and bad weights refused.
+
+use std::path::Path;
+use std::process::Command;
+
+/// LiDAR input: the GT cars of 000107 but cars 1 and 4 (Detection Recovery must find those);
+/// 2D input: every car, left = label box, right = the GT box projected into image_3.
+fn inputs(dir: &Path) {
+    let root = kitti::KittiRoot::new(&testdata::sample_root()).unwrap();
+    let calib = root.calib("000107").unwrap();
+    let size = root.left_size("000107").unwrap();
+    let cars: Vec<kitti::Object> = root.labels("000107").unwrap().unwrap().into_iter().filter(|o| o.kind == "Car").collect();
+    let scored = |o: &kitti::Object| kitti::Object { score: Some(0.9), ..o.clone() };
+    let lidar: Vec<_> = cars.iter().enumerate().filter(|(i, _)| *i != 1 && *i != 4).map(|(_, o)| scored(o)).collect();
+    let left: Vec<_> = cars.iter().map(scored).collect();
+    let right: Vec<_> = cars
+        .iter()
+        .map(|o| kitti::Object { bbox: calib.project_box(geometry::View::Right, &o.box3d(&calib), size).unwrap(), ..scored(o) })
+        .collect();
+    for (name, objs) in [("lidar", lidar), ("left", left), ("right", right)] {
+        std::fs::create_dir_all(dir.join(name)).unwrap();
+        kitti::write_objects_atomic(&dir.join(name).join("000107.txt"), &objs).unwrap();
+    }
+}
+
+fn fuse(dir: &Path, out: &str, device: &str, localizer: &Path) -> std::process::Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_hlcf"));
+    c.current_dir(testdata::repo()).args(["fuse", "--data", "data/sample", "--device", device]);
+    for (flag, sub) in [("--lidar", "lidar"), ("--rgb-left", "left"), ("--rgb-right", "right"), ("--out", out)] {
+        c.arg(flag).arg(dir.join(sub));
+    }
+    c.arg("--localizer").arg(localizer);
+    c.output().unwrap()
+}
+
+fn fixture() -> std::path::PathBuf {
+    testdata::repo().join("tests/fixtures/frustum_pointnet/release_random.pth")
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+/// The localizer runs on the frame's frustums and its boxes go through verification; the same
+/// run twice gives the same file (seeded point draws). The weights are random, so what is
+/// checked is the plumbing: the library's own boxes are checked against the release in
+/// crates/models/tests/frustum_pointnet_parity.rs.
+#[test]
+fn fuse_runs_the_frustum_pointnet_and_is_deterministic() {
+    let d = tempfile::tempdir().unwrap();
+    inputs(d.path());
+    let a = fuse(d.path(), "a", "cpu", &fixture());
+    let err = String::from_utf8_lossy(&a.stderr);
+    assert!(a.status.success(), "{err}");
+    assert!(err.contains("localizer: Frustum PointNet") && err.contains("on the CPU (flex)"), "{err}");
+    let s = summary(&d.path().join("a"));
+    assert!(s["localizer"].as_str().unwrap().starts_with("frustum_pointnet:"), "{s}");
+    assert_eq!(s["failed"].as_array().unwrap().len(), 0, "{s}");
+    // Both removed cars reach the localizer (as frustums), whatever random weights make of them.
+    assert!(s["total"]["frustums_kept"].as_u64().unwrap() >= 2, "{s}");
+    let fused = std::fs::read_to_string(d.path().join("a/000107.txt")).unwrap();
+    assert!(fused.lines().count() >= 5, "the 5 LiDAR cars stay: {fused}");
+    let b = fuse(d.path(), "b", "cpu", &fixture());
+    assert!(b.status.success());
+    assert_eq!(std::fs::read_to_string(d.path().join("b/000107.txt")).unwrap(), fused);
+}
+
+/// A truncated or missing checkpoint is one clear error naming the file, before any frame.
+#[test]
+fn bad_localizer_weights_are_an_error_naming_the_file() {
+    let d = tempfile::tempdir().unwrap();
+    inputs(d.path());
+    let bytes = std::fs::read(fixture()).unwrap();
+    let cut = d.path().join("cut.pth");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    for (w, what) in [(cut.clone(), "cut.pth"), (d.path().join("none.safetensors"), "none.safetensors")] {
+        let o = fuse(d.path(), "out", "cpu", &w);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{err}");
+        assert!(err.contains(what) && !err.contains("panicked"), "{err}");
+        assert!(!d.path().join("out/000107.txt").exists());
+    }
+}
