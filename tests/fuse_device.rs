@@ -1,28 +1,11 @@
 //! `hlcf fuse --device`: the GPU and CPU kernels give identical fused files, and without a
 //! Vulkan driver `auto` falls back to the CPU with a one-line notice.
 
+mod common;
+
+use common::stereo_inputs as inputs;
 use std::path::Path;
 use std::process::Command;
-
-/// LiDAR input: the GT of 000107 without cars 1 and 4; 2D input: every car, left = label box,
-/// right = the GT box projected into image_3.
-fn inputs(dir: &Path) {
-    let root = kitti::KittiRoot::new(&testdata::sample_root()).unwrap();
-    let calib = root.calib("000107").unwrap();
-    let size = root.left_size("000107").unwrap();
-    let cars: Vec<kitti::Object> = root.labels("000107").unwrap().unwrap().into_iter().filter(|o| o.kind == "Car").collect();
-    let scored = |o: &kitti::Object| kitti::Object { score: Some(0.9), ..o.clone() };
-    let lidar: Vec<_> = cars.iter().enumerate().filter(|(i, _)| *i != 1 && *i != 4).map(|(_, o)| scored(o)).collect();
-    let left: Vec<_> = cars.iter().map(scored).collect();
-    let right: Vec<_> = cars
-        .iter()
-        .map(|o| kitti::Object { bbox: calib.project_box(geometry::View::Right, &o.box3d(&calib), size).unwrap(), ..scored(o) })
-        .collect();
-    for (name, objs) in [("lidar", lidar), ("left", left), ("right", right)] {
-        std::fs::create_dir_all(dir.join(name)).unwrap();
-        kitti::write_objects_atomic(&dir.join(name).join("000107.txt"), &objs).unwrap();
-    }
-}
 
 fn fuse(dir: &Path, out: &str, device: &str, env: &[(&str, &str)]) -> std::process::Output {
     let mut c = Command::new(env!("CARGO_BIN_EXE_hlcf"));

@@ -166,8 +166,19 @@ fn forward_matches_the_release_on_the_cpu_backend() {
 /// frustums keep this test to minutes.
 const WGPU_SUBSET: [usize; 3] = [1, 5, 7];
 
+/// Maintainer-only (`cargo test --release --workspace --test frustum_pointnet_parity --
+/// --ignored`): cubecl's matmul autotune of the release-width layers on lavapipe takes more than
+/// ten minutes on a cold cache, which CI cannot spend. CI runs
+/// `tiny_network_gives_the_same_outputs_on_wgpu_and_flex` instead.
 #[test]
+#[ignore]
 fn forward_matches_the_release_on_wgpu() {
+    // cubecl times every candidate matmul kernel per new shape; on lavapipe (software) that
+    // took more than ten minutes for this network. The kernel chosen changes only the f32
+    // rounding of the products, well inside the tolerance, so this test tunes minimally.
+    // Safety: set before any thread reads cubecl's configuration (it is read once, at the
+    // first GPU call, which this test makes below).
+    unsafe { std::env::set_var("CUBECL_AUTOTUNE_LEVEL", "minimal") };
     let Some(device) = common::wgpu_device() else { return };
     check(&device, Arc::new(CpuSamplingOps), "wgpu", Some(&WGPU_SUBSET));
 }
@@ -207,4 +218,65 @@ fn missing_or_misshaped_weights_are_named() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("shape"), "{e}");
+}
+
+/// The same modules (the tiny layout, identical random weights, BatchNorm statistics set to
+/// non-trivial values) on wgpu and on flex, on the fixture's real frustums with the reference's
+/// draws: every output within 1e-4. With the release parity on flex above, this ties wgpu to
+/// the release.
+#[test]
+fn tiny_network_gives_the_same_outputs_on_wgpu_and_flex() {
+    let Some(device) = common::wgpu_device() else { return };
+    let cfg = FrustumPointNetConfig::tiny();
+    let flex = Device::flex();
+    let cpu = FrustumPointNet::new_random(cfg.clone(), &flex, Arc::new(CpuSamplingOps)).unwrap();
+    // random BN statistics, so that the running-statistics path is exercised
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("tiny.safetensors");
+    {
+        use burn::store::{ModuleSnapshot, SafetensorsStore};
+        let mut store = SafetensorsStore::from_file(&path);
+        cpu.net().save_into(&mut store).unwrap();
+    }
+    let mut tensors = read_safetensors(&path);
+    let mut k = 0u32;
+    for (name, t) in tensors.iter_mut() {
+        if name.ends_with("running_var") || name.ends_with("running_mean") {
+            let v: Vec<f32> = (0..t.numel())
+                .map(|_| {
+                    k = k.wrapping_mul(1664525).wrapping_add(1013904223);
+                    let u = (k >> 8) as f32 / (1u32 << 24) as f32;
+                    if name.ends_with("running_var") { 0.5 + u } else { u - 0.5 }
+                })
+                .collect();
+            *t = St::f32(&t.shape.clone(), &v);
+        }
+    }
+    std::fs::write(&path, common::safetensors_bytes(&tensors)).unwrap();
+    let load = |d: &Device| {
+        use burn::store::{ModuleSnapshot, SafetensorsStore};
+        let mut net = models::frustum_pointnet::FrustumPointNetNet::init(&cfg, d);
+        let mut store = SafetensorsStore::from_file(&path);
+        net.load_from(&mut store).unwrap();
+        FrustumPointNet::from_modules(cfg.clone(), net, d, Arc::new(CpuSamplingOps)).unwrap()
+    };
+    let (a, b) = (load(&flex), load(&device));
+    let f = fixture(Some(&WGPU_SUBSET));
+    let frustums: Vec<&[[f32; 5]]> = f.frustums.iter().map(|v| v.as_slice()).collect();
+    let run = |m: &FrustumPointNet| {
+        let mut draws = models::frustum_pointnet::SeededDraws::new(7);
+        m.forward(&frustums, f.one_hot.clone(), &mut draws).expect("forward")
+    };
+    let (x, y) = (run(&a), run(&b));
+    assert_eq!(x.mask, y.mask, "object masks");
+    assert_eq!(x.object_points, y.object_points, "the same draws");
+    for (name, p, q) in [
+        ("seg_logits", &x.seg_logits, &y.seg_logits),
+        ("seg_center", &x.seg_center, &y.seg_center),
+        ("tnet_center", &x.tnet_center, &y.tnet_center),
+        ("box_features", &x.box_features, &y.box_features),
+        ("outputs", &x.outputs, &y.outputs),
+    ] {
+        close(name, &host(q.clone()), &host(p.clone()), "wgpu vs flex (tiny)");
+    }
 }
