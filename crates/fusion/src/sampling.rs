@@ -48,6 +48,9 @@
 
 /// The largest coordinate magnitude accepted: squared distances of such points stay finite.
 pub const MAX_COORD: f32 = 1e18;
+/// The most samples one farthest point sampling call may ask for (per batch element): with
+/// `npoint` allowed above the cloud's size, this bounds the output.
+pub const MAX_FPS_SAMPLES: usize = 1 << 20;
 /// The initial "distance to the chosen set" of farthest point sampling (mmcv's `temp` fill).
 pub const FPS_INIT_DIST: f32 = 1e10;
 
@@ -175,7 +178,7 @@ pub fn check_fps(points: &[[f32; 3]], batch: usize, npoint: usize) -> Result<usi
     if n == 0 && npoint > 0 && batch > 0 {
         return Err(SamplingError::TooManySamples { npoint, n });
     }
-    if n > u32::MAX as usize || batch.checked_mul(npoint).is_none() {
+    if n > u32::MAX as usize || npoint > MAX_FPS_SAMPLES || batch.checked_mul(npoint).is_none() {
         return Err(SamplingError::TooLarge { what: "farthest point sampling" });
     }
     check_coords("point", points)?;

@@ -155,6 +155,9 @@ fn bad_inputs_are_errors_and_empty_inputs_are_empty() {
     assert_eq!(ops.ball_query(&[], &pts, 1, 0.0, 1.0, 2), Ok(vec![0; 8]));
     assert_eq!(ops.three_nn(&[], &pts, 1), Ok((vec![], vec![])));
     // Errors name the problem.
+    // More samples than points are allowed, but bounded.
+    let too_many = fusion::sampling::MAX_FPS_SAMPLES + 1;
+    assert_eq!(ops.furthest_point_sample(&pts, 1, too_many), Err(SamplingError::TooLarge { what: "farthest point sampling" }));
     let e = ops.furthest_point_sample(&[], 1, 5).unwrap_err().to_string();
     assert!(e.contains("5 points from 0"), "{e}");
 }

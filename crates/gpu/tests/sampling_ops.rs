@@ -177,7 +177,6 @@ fn edge_cases() {
     let nan = [[0.0, f32::NAN, 0.0], [1.0, 0.0, 0.0]];
     type Case = (Result<Vec<u32>, SamplingError>, Result<Vec<u32>, SamplingGpuError>);
     let cases: Vec<Case> = vec![
-        (CpuSamplingOps.furthest_point_sample(&pts, 1, 21), g.try_furthest_point_sample(&pts, 1, 21)),
         (CpuSamplingOps.furthest_point_sample(&[], 1, 1), g.try_furthest_point_sample(&[], 1, 1)),
         (CpuSamplingOps.furthest_point_sample(&nan, 1, 2), g.try_furthest_point_sample(&nan, 1, 2)),
         (CpuSamplingOps.furthest_point_sample(&pts, 3, 2), g.try_furthest_point_sample(&pts, 3, 2)),
@@ -196,6 +195,9 @@ fn edge_cases() {
     assert!(matches!(g.furthest_point_sample(&nan, 1, 2), Err(SamplingError::BadCoordinate { index: 0, .. })));
     assert_eq!(g.fallbacks(), 0);
     assert!(matches!(g.try_three_nn(&nan, &pts, 1), Err(SamplingGpuError::Input(SamplingError::BadCoordinate { .. }))));
+    // More samples than points is no error (mmcv's behaviour): index 0 repeats on both.
+    let over = same_fps(g, &pts, 1, 21, "21 of 20");
+    assert_eq!(over[20], 0);
     // Buffers are reused: a small call after a big one is still exact.
     same_fps(g, &pts, 2, 10, "small after big");
 }
@@ -220,7 +222,7 @@ fn a_forced_fallback_is_counted_and_the_strict_calls_refuse_it() {
     assert_eq!(small.fallbacks(), 3);
     assert_eq!(SamplingOps::fallbacks(&small), 3);
     // An input error is not a fallback.
-    assert!(small.furthest_point_sample(&pts, 1, 5000).is_err());
+    assert!(small.furthest_point_sample(&[[f32::NAN, 0.0, 0.0]], 1, 1).is_err());
     assert_eq!(small.fallbacks(), 3);
     // A few points still fit: the GPU answers and nothing more is counted.
     assert_eq!(small.furthest_point_sample(&pts[..20], 1, 5), CpuSamplingOps.furthest_point_sample(&pts[..20], 1, 5));
