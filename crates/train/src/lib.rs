@@ -1,11 +1,13 @@
 //! Training of the Frustum PointNet localizer in Rust, with Burn's autodiff over the same modules
 //! that run inference ([`models::frustum_pointnet`]).
 //!
+//! - [`dataset`]: training frustums from KITTI ground truth (the release's recipe).
 //! - [`loss`]: the eight-term loss, fixed (default) or the release's bug for bug.
 //! - [`Step`]: one optimisation step as the release's mmengine loop does it: forward in training
 //!   mode (BatchNorm on batch statistics), the summed loss, backward, gradient clipping by the
 //!   GLOBAL norm (PyTorch's `clip_grad_norm_`, not Burn's per-parameter clipping), AdamW.
 
+pub mod dataset;
 pub mod loss;
 
 pub use loss::{LossKind, LossTerms, Targets};
