@@ -119,6 +119,15 @@ impl Box3d {
     pub fn gravity_centre(&self) -> Vector3<f64> {
         Vector3::new(self.x, self.y, self.z + self.h * 0.5)
     }
+    /// From the networks' f32 layout `(x, y, z, l, w, h, yaw)` (mmdet3d's LiDAR box tensor).
+    pub fn from_f32(b: [f32; 7]) -> Box3d {
+        let [x, y, z, l, w, h, yaw] = b.map(|v| v as f64);
+        Box3d { x, y, z, l, w, h, yaw }
+    }
+    /// To the networks' f32 layout `(x, y, z, l, w, h, yaw)`.
+    pub fn to_f32(&self) -> [f32; 7] {
+        [self.x, self.y, self.z, self.l, self.w, self.h, self.yaw].map(|v| v as f32)
+    }
     pub fn volume(&self) -> f64 {
         self.l * self.w * self.h
     }

@@ -148,7 +148,7 @@ fn check_boxes(f: &Fixture, dets: &[RawBox], dev_name: &str) {
     let mut worst_score = 0.0f64;
     for i in 0..k {
         let b = &rb[i * 7..i * 7 + 7];
-        let rbox = geometry::Box3d { x: b[0] as f64, y: b[1] as f64, z: b[2] as f64, l: b[3] as f64, w: b[4] as f64, h: b[5] as f64, yaw: b[6] as f64 };
+        let rbox = geometry::Box3d::from_f32(b.try_into().unwrap());
         let best = dets
             .iter()
             .enumerate()

@@ -45,10 +45,11 @@ impl Default for OptimConfig {
     }
 }
 
-/// Sums the squares of every gradient (pass 1) or scales them (pass 2).
+/// Sums the squares of every gradient on the device (pass 1: one read-back per step, not one
+/// per parameter) or scales them (pass 2).
 struct GradNorm<'a> {
     grads: &'a mut GradientsParams,
-    sum_sq: f64,
+    sum_sq: Option<Tensor<1>>,
     scale: Option<f32>,
 }
 
@@ -57,8 +58,11 @@ impl ModuleVisitor for GradNorm<'_> {
         match self.scale {
             None => {
                 if let Some(g) = self.grads.get::<D>(param.id) {
-                    let s: f32 = g.powi_scalar(2).sum().into_scalar();
-                    self.sum_sq += s as f64;
+                    let s = g.powi_scalar(2).sum();
+                    self.sum_sq = Some(match self.sum_sq.take() {
+                        Some(acc) => acc + s,
+                        None => s,
+                    });
                 }
             }
             Some(k) => {
@@ -73,11 +77,11 @@ impl ModuleVisitor for GradNorm<'_> {
 /// PyTorch's `clip_grad_norm_(max_norm, norm_type=2)`: every gradient times
 /// `min(1, max_norm / (total_norm + 1e-6))`. Returns the total norm before clipping.
 pub fn clip_grad_norm(module: &impl Module, grads: &mut GradientsParams, max_norm: f32) -> f32 {
-    let mut v = GradNorm { grads, sum_sq: 0.0, scale: None };
+    let mut v = GradNorm { grads, sum_sq: None, scale: None };
     module.visit(&mut v);
-    let total = v.sum_sq.sqrt() as f32;
+    let total = v.sum_sq.map_or(0.0, |s| s.into_scalar::<f32>().sqrt());
     let coef = (max_norm / (total + 1e-6)).min(1.0);
-    let mut v = GradNorm { grads, sum_sq: 0.0, scale: Some(coef) };
+    let mut v = GradNorm { grads, sum_sq: None, scale: Some(coef) };
     module.visit(&mut v);
     total
 }

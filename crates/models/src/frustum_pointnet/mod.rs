@@ -56,10 +56,10 @@ fn argmax(v: &[f32]) -> usize {
 pub fn decode(cfg: &FrustumPointNetConfig, seg_center: [f32; 3], tnet_center: [f32; 3], out: &[f32]) -> Prediction {
     let a = cfg.anchors.len();
     let h = cfg.headings.len();
-    let c: Vec<f32> = (0..3).map(|k| seg_center[k] + tnet_center[k] + out[k]).collect();
+    let c: [f32; 3] = std::array::from_fn(|k| seg_center[k] + tnet_center[k] + out[k]);
     let size_class = argmax(&out[3 + 3 * a..3 + 4 * a]);
     let anchor = cfg.anchors[size_class];
-    let size: Vec<f32> = (0..3).map(|k| out[3 + 3 * size_class + k] * anchor[k] + anchor[k]).collect();
+    let size: [f32; 3] = std::array::from_fn(|k| out[3 + 3 * size_class + k] * anchor[k] + anchor[k]);
     let heading_class = argmax(&out[3 + 4 * a + h..3 + 4 * a + 2 * h]);
     let bin = std::f32::consts::PI / h as f32;
     let yaw = out[3 + 4 * a + heading_class] * bin + cfg.headings[heading_class];
@@ -67,15 +67,7 @@ pub fn decode(cfg: &FrustumPointNetConfig, seg_center: [f32; 3], tnet_center: [f
     let two_pi = 2.0 * std::f32::consts::PI;
     let yaw = yaw - (yaw / two_pi + 0.5).floor() * two_pi;
     Prediction {
-        bbox: Box3d {
-            x: c[0] as f64,
-            y: c[1] as f64,
-            z: c[2] as f64,
-            l: size[0] as f64,
-            w: size[1] as f64,
-            h: size[2] as f64,
-            yaw: yaw as f64,
-        },
+        bbox: Box3d::from_f32([c[0], c[1], c[2], size[0], size[1], size[2], yaw]),
         size_class,
         heading_class,
     }

@@ -204,10 +204,15 @@ pub struct Level {
 /// Largest grouped map built at once at inference (see [`PointSa::forward`]).
 pub const GROUP_BYTES: usize = 64 << 20;
 
-fn rows(idx: &[u32], per: usize, n: usize, device: &Device) -> Tensor<1, Int> {
-    // index i of batch element b = i / per points into rows b * n + idx
-    let v: Vec<i64> = idx.iter().enumerate().map(|(i, &k)| ((i / per) * n + k as usize) as i64).collect();
+/// Row indices into a batch-major `[batch * n, C]` map: entry i of `idx` belongs to batch
+/// element `first + i / per` and picks its point `idx[i]`.
+fn rows_from(idx: &[u32], per: usize, n: usize, first: usize, device: &Device) -> Tensor<1, Int> {
+    let v: Vec<i64> = idx.iter().enumerate().map(|(i, &k)| ((first + i / per) * n + k as usize) as i64).collect();
     Tensor::from_data(TensorData::new(v, [idx.len()]), device)
+}
+
+fn rows(idx: &[u32], per: usize, n: usize, device: &Device) -> Tensor<1, Int> {
+    rows_from(idx, per, n, 0, device)
 }
 
 fn sampling(what: &str, e: impl std::fmt::Display) -> Error {
@@ -253,10 +258,7 @@ impl PointSa {
             let mut pooled = Vec::new();
             for b0 in (0..batch).step_by(chunk) {
                 let nb = chunk.min(batch - b0);
-                let part = &idx[b0 * np * ns..(b0 + nb) * np * ns];
-                let global: Vec<i64> =
-                    part.iter().enumerate().map(|(i, &k)| ((b0 + i / (np * ns)) * n + k as usize) as i64).collect();
-                let gather = Tensor::<1, Int>::from_data(TensorData::new(global, [nb * np * ns]), &device);
+                let gather = rows_from(&idx[b0 * np * ns..(b0 + nb) * np * ns], np * ns, n, b0, &device);
                 // QueryAndGroup: xyz relative to the centre, then the features
                 let grouped = xyz_t.clone().select(0, gather.clone()).reshape([nb * np, ns, 3]);
                 let centres = new_xyz_t.clone().narrow(0, b0 * np, nb * np).reshape([nb * np, 1, 3]);

@@ -171,7 +171,7 @@ pub fn predict(cfg: &PointPillarsConfig, maps: &HeadMaps, anchors: &[[f32; 7]]) 
 }
 
 fn bev_box(b: &[f32; 7]) -> Box3d {
-    Box3d { x: b[0] as f64, y: b[1] as f64, z: 0.0, l: b[3] as f64, w: b[4] as f64, h: 1.0, yaw: b[6] as f64 }
+    Box3d { z: 0.0, h: 1.0, ..Box3d::from_f32(*b) }
 }
 
 impl RawBox {
@@ -179,15 +179,7 @@ impl RawBox {
     pub fn to_det3d(&self) -> Option<Det3d> {
         let b = &self.bbox;
         Some(Det3d {
-            bbox: Box3d {
-                x: b[0] as f64,
-                y: b[1] as f64,
-                z: b[2] as f64,
-                l: b[3] as f64,
-                w: b[4] as f64,
-                h: b[5] as f64,
-                yaw: b[6] as f64,
-            },
+            bbox: Box3d::from_f32(*b),
             class: Class::from_index(self.label)?,
             score: self.score as f64,
         })
