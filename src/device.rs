@@ -96,6 +96,8 @@ pub fn frustum_localizer(
 ) -> Result<models::frustum_pointnet::FrustumPointNet> {
     use models::frustum_pointnet::{FrustumPointNet, FrustumPointNetConfig};
     let bytes = weights_bytes(path, weights_convert::Model::FrustumPointNetRelease, None)?;
+    // a training checkpoint (`hlcf train-localizer`'s last.safetensors) also holds AdamW's state
+    let bytes = train::checkpoint::strip_optimizer(bytes, &path.display().to_string())?;
     let device = burn_device_on(ctx, choice)?;
     let ops: Arc<dyn fusion::sampling::SamplingOps + Send + Sync> = match ctx.filter(|_| is_gpu(&device)) {
         Some(ctx) => Arc::new(gpu::GpuSamplingOps::new(ctx.clone())),

@@ -10,6 +10,7 @@ mod fuse_fit_cmd;
 mod info_cmd;
 mod lidar_cmd;
 mod panics;
+mod train_cmd;
 mod viz;
 
 #[derive(Parser)]
@@ -35,6 +36,8 @@ enum Command {
     Fuse(fuse_cmd::Args),
     /// Fit a score fusion on a labelled split, for `hlcf fuse --score-model`.
     FuseFit(fuse_fit_cmd::Args),
+    /// Train the Frustum PointNet localizer on KITTI ground truth, for `hlcf fuse --localizer`.
+    TrainLocalizer(train_cmd::Args),
 }
 
 fn main() {
@@ -54,6 +57,7 @@ fn main() {
         Command::Eval(a) => eval_cmd::run(a),
         Command::Fuse(a) => fuse_cmd::run(a),
         Command::FuseFit(a) => fuse_fit_cmd::run(a),
+        Command::TrainLocalizer(a) => train_cmd::run(a),
     };
     if let Err(e) = res {
         eprintln!("error: {e:#}");

@@ -290,3 +290,62 @@ fn draw_text(img: &mut RgbImage, x0: u32, y0: u32, text: &str, c: Rgb<u8>) -> u3
     }
     x
 }
+
+/// The training curve as PNG bytes: the mean training loss per epoch (left panel) and the
+/// validation IoU_3D per epoch, overall and per class (right panel).
+pub fn training_curve(history: &[train::run::EpochRecord]) -> Vec<u8> {
+    const W: u32 = 1000;
+    const H: u32 = 420;
+    let mut img = RgbImage::from_pixel(W, H, Rgb([24, 24, 28]));
+    let loss: Vec<f64> = history.iter().map(|r| r.loss as f64).collect();
+    let iou = |f: &dyn Fn(&train::run::EpochRecord) -> Option<f64>| -> Vec<Option<f64>> { history.iter().map(f).collect() };
+    let lmax = loss.iter().cloned().fold(f64::MIN, f64::max).max(1e-9);
+    let panels = [(20u32, "training loss", lmax), (W / 2 + 10, "validation IoU_3D", 1.0)];
+    for (x0, title, ymax) in panels {
+        let (x1, y0, y1) = (x0 + W / 2 - 40, 50u32, H - 40);
+        for (a, b) in [((x0, y1), (x1, y1)), ((x0, y0), (x0, y1))] {
+            draw_line_segment_mut(&mut img, (a.0 as f32, a.1 as f32), (b.0 as f32, b.1 as f32), Rgb([160, 160, 160]));
+        }
+        draw_text(&mut img, x0, 14, title, Rgb([230, 230, 230]));
+        draw_text(&mut img, x0 + 4, y0 - 20, &format!("{ymax:.3}"), Rgb([140, 140, 140]));
+        draw_text(&mut img, x1 - 120, y1 + 12, &format!("epoch {}", history.len()), Rgb([140, 140, 140]));
+    }
+    let plot = |img: &mut RgbImage, x0: u32, ymax: f64, vals: &[Option<f64>], c: Rgb<u8>| {
+        let (x1, y0, y1) = (x0 + W / 2 - 40, 50f32, (H - 40) as f32);
+        let n = vals.len().max(2) - 1;
+        let px = |i: usize, v: f64| {
+            (x0 as f32 + (x1 - x0) as f32 * i as f32 / n as f32, y1 - (y1 - y0) * (v / ymax).clamp(0.0, 1.0) as f32)
+        };
+        let mut prev: Option<(f32, f32)> = None;
+        for (i, v) in vals.iter().enumerate() {
+            let Some(v) = v else {
+                prev = None;
+                continue;
+            };
+            let p = px(i, *v);
+            if let Some(q) = prev {
+                draw_line_segment_mut(img, q, p, c);
+            }
+            imageproc::drawing::draw_filled_circle_mut(img, (p.0 as i32, p.1 as i32), 2, c);
+            prev = Some(p);
+        }
+    };
+    plot(&mut img, 20, lmax, &loss.iter().map(|&v| Some(v)).collect::<Vec<_>>(), Rgb([255, 200, 80]));
+    let x0 = W / 2 + 10;
+    let lines: [(&str, Vec<Option<f64>>, Rgb<u8>); 4] = [
+        ("all", iou(&|r| (r.val.objects > 0).then_some(r.val.mean_iou_3d as f64)), Rgb([255, 255, 255])),
+        ("Car", iou(&|r| r.val.class_mean_iou_3d[2].map(f64::from)), Rgb([80, 200, 255])),
+        ("Ped", iou(&|r| r.val.class_mean_iou_3d[0].map(f64::from)), Rgb([255, 110, 110])),
+        ("Cyc", iou(&|r| r.val.class_mean_iou_3d[1].map(f64::from)), Rgb([120, 230, 120])),
+    ];
+    let mut lx = x0 + 200;
+    for (name, vals, c) in &lines {
+        plot(&mut img, x0, 1.0, vals, *c);
+        lx = draw_text(&mut img, lx, 14, name, *c) + 12;
+    }
+    let mut png = Vec::new();
+    image::DynamicImage::ImageRgb8(img)
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .expect("PNG encoding to memory does not fail");
+    png
+}

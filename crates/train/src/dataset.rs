@@ -114,3 +114,46 @@ pub fn frame_samples(
     }
     out
 }
+
+/// The frustums of a split's frames.
+#[derive(Debug, Default)]
+pub struct SplitSamples {
+    pub samples: Vec<Sample>,
+    /// Frames that gave samples (or none, having no object of the three classes).
+    pub frames: usize,
+    /// Frames of the split without a point cloud in the root (a KITTI subset): skipped.
+    pub absent: usize,
+    /// Frames that could not be read (a corrupt cloud, a malformed label or calib line), with why.
+    pub failed: Vec<(String, String)>,
+}
+
+/// The training frustums of the frames `ids` of `root` (the sweep range- and FOV-filtered as
+/// Detection Recovery sees it; the right image's size is the left's when image_3 is absent:
+/// KITTI's two colour cameras have the same size).
+pub fn root_samples(root: &kitti::KittiRoot, ids: &[String], cfg: &DatasetConfig, ops: &dyn PointOps) -> SplitSamples {
+    let mut out = SplitSamples::default();
+    for id in ids {
+        if !root.path("velodyne", id, "bin").exists() {
+            out.absent += 1;
+            continue;
+        }
+        let frame = (|| -> kitti::Result<Vec<Sample>> {
+            let Some(labels) = root.labels(id)? else { return Ok(Vec::new()) };
+            let calib = root.calib(id)?;
+            let left = root.left_size(id)?;
+            let right = root.right_size(id)?.unwrap_or(left);
+            let points = root.points(id)?;
+            let points = kitti::fov_filter(&kitti::range_filter(&points, &kitti::POINT_CLOUD_RANGE), &calib, left);
+            let objects: Vec<(Class, Box2d, Box3d)> = labels.iter().filter_map(|o| Some((o.class()?, o.bbox, o.box3d(&calib)))).collect();
+            Ok(frame_samples(id, &calib, &points, &objects, right, cfg, ops))
+        })();
+        match frame {
+            Ok(s) => {
+                out.frames += 1;
+                out.samples.extend(s);
+            }
+            Err(e) => out.failed.push((id.clone(), e.to_string())),
+        }
+    }
+    out
+}

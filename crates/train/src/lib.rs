@@ -5,15 +5,24 @@
 //! - [`loss`]: the eight-term loss, fixed (default) or the release's bug for bug.
 //! - [`Step`]: one optimisation step as the release's mmengine loop does it: forward in training
 //!   mode (BatchNorm on batch statistics), the summed loss, backward, gradient clipping by the
-//!   GLOBAL norm (PyTorch's `clip_grad_norm_`, not Burn's per-parameter clipping), AdamW.
+//!   GLOBAL norm (PyTorch's `clip_grad_norm_`, not Burn's per-parameter clipping), AdamW
+//!   ([`adamw`], PyTorch's order of operations).
+//! - [`augment`], [`schedule`], [`checkpoint`]: the release's augmentation and learning-rate
+//!   schedule; checkpoints as one safetensors file with the optimiser state.
+//! - [`run`]: epochs, validation IoU_3D, checkpoints and metrics (`hlcf train-localizer`).
 
+pub mod adamw;
+pub mod augment;
+pub mod checkpoint;
 pub mod dataset;
 pub mod loss;
+pub mod run;
+pub mod schedule;
 
 pub use loss::{LossKind, LossTerms, Targets};
 
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use fusion::sampling::SamplingOps;
 use models::frustum_pointnet::{Batch, Forward, FrustumPointNetConfig, FrustumPointNetNet, PointDraws};
@@ -135,7 +144,7 @@ pub struct Trainer {
     pub optim_config: OptimConfig,
     /// `None` only while a step moves it through the optimiser.
     net: Option<FrustumPointNetNet>,
-    optim: ModuleOptimizer,
+    pub optim: adamw::AdamW,
     device: Device,
     /// Record every parameter's gradient norm in the step reports (diagnostics).
     pub record_grad_norms: bool,
@@ -146,13 +155,13 @@ impl Trainer {
     pub fn new(config: FrustumPointNetConfig, net: FrustumPointNetNet, optim_config: OptimConfig, device: &Device) -> Self {
         let device = if device.is_autodiff() { device.clone() } else { device.clone().autodiff() };
         let net = net.fork(&device).train();
-        let optim = AdamWConfig::new()
-            .with_beta_1(optim_config.beta_1)
-            .with_beta_2(optim_config.beta_2)
-            .with_epsilon(optim_config.epsilon)
-            .with_weight_decay(optim_config.weight_decay)
-            .init();
+        let optim = adamw::AdamW::new(optim_config.clone());
         Trainer { config, optim_config, net: Some(net), optim, device, record_grad_norms: false }
+    }
+
+    /// The training (autodiff) device.
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 
     pub fn net(&self) -> &FrustumPointNetNet {
@@ -196,7 +205,7 @@ impl Trainer {
         let param_grad_norms = if self.record_grad_norms { grad_norms_by_path(self.net(), &grads) } else { Vec::new() };
         let grad_norm = clip_grad_norm(self.net(), &mut grads, self.optim_config.max_grad_norm);
         let net = self.net.take().expect("the network is back after every step");
-        self.net = Some(self.optim.step(lr, net, grads));
+        self.net = Some(self.optim.step(lr, net, &mut grads));
         let forward = Forward {
             seg_logits: f.seg_logits.detach(),
             seg_center: f.seg_center.detach(),

@@ -1,0 +1,99 @@
+//! AdamW as PyTorch computes it (`torch.optim.AdamW`, the single-tensor path it takes on the CPU),
+//! with its state keyed by module PATH.
+//!
+//! Why not Burn's `AdamW`: its state is keyed by `ParamId`, which a module loaded again from a
+//! safetensors checkpoint does not keep, and it saves to burnpack; a checkpoint here is one
+//! safetensors file that holds the weights and this state by name (see [`crate::checkpoint`]).
+//! The order of operations is PyTorch's, every scalar in f32 as PyTorch's kernels use them:
+//!
+//! ```text
+//! p      = p * (1 - lr * wd)
+//! m      = m + (1 - b1) * (g - m)                  (lerp)
+//! v      = v * b2 + ((1 - b2) * g) * g             (addcmul)
+//! denom  = sqrt(v) / sqrt(1 - b2^t) + eps
+//! p      = p + ((-lr / (1 - b1^t)) * m) / denom    (addcdiv)
+//! ```
+
+use crate::OptimConfig;
+use burn::module::{Module, ModuleMapper, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::Tensor;
+use std::collections::BTreeMap;
+
+/// The two moments of one parameter, flattened (the parameter's element order).
+#[derive(Debug, Clone)]
+pub struct Moments {
+    pub exp_avg: Tensor<1>,
+    pub exp_avg_sq: Tensor<1>,
+}
+
+/// The optimiser: its settings, the step count, and the moments by parameter path.
+#[derive(Debug, Clone)]
+pub struct AdamW {
+    pub config: OptimConfig,
+    /// Steps taken (PyTorch's `state['step']`, the same for every parameter here).
+    pub step: u64,
+    pub state: BTreeMap<String, Moments>,
+}
+
+impl AdamW {
+    pub fn new(config: OptimConfig) -> Self {
+        AdamW { config, step: 0, state: BTreeMap::new() }
+    }
+
+    /// One update of every parameter of `module` that has a gradient in `grads`, at `lr`.
+    pub fn step<M: Module>(&mut self, lr: f64, module: M, grads: &mut GradientsParams) -> M {
+        self.step += 1;
+        let mut mapper = Update { optim: self, grads, lr, path: Vec::new() };
+        module.map(&mut mapper)
+    }
+}
+
+struct Update<'a> {
+    optim: &'a mut AdamW,
+    grads: &'a mut GradientsParams,
+    lr: f64,
+    path: Vec<String>,
+}
+
+impl ModuleMapper for Update<'_> {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, tensor, mapper) = param.consume();
+        let Some(grad) = self.grads.remove::<D>(id) else {
+            return Param::from_mapped_value(id, tensor, mapper);
+        };
+        let c = &self.optim.config;
+        let t = self.optim.step as i32;
+        let require_grad = tensor.is_require_grad();
+        let shape = tensor.shape();
+        let p = tensor.inner();
+        let g = grad.to_device(&p.device()).reshape([shape.num_elements()]);
+        let flat = p.reshape([shape.num_elements()]);
+        let key = self.path.join(".");
+        let (b1, b2) = (c.beta_1, c.beta_2);
+        let prev = self.optim.state.remove(&key);
+        let (m, v) = match prev {
+            Some(Moments { exp_avg, exp_avg_sq }) => (exp_avg, exp_avg_sq),
+            None => (g.zeros_like(), g.zeros_like()),
+        };
+        let decayed = flat.mul_scalar((1.0 - self.lr * c.weight_decay as f64) as f32);
+        let m = m.clone() + (g.clone() - m).mul_scalar(1.0 - b1);
+        let v = v.mul_scalar(b2) + g.clone().mul_scalar(1.0 - b2) * g;
+        let bc1 = 1.0 - (b1 as f64).powi(t);
+        let bc2_sqrt = (1.0 - (b2 as f64).powi(t)).sqrt();
+        let denom = v.clone().sqrt().div_scalar(bc2_sqrt as f32).add_scalar(c.epsilon);
+        let updated = decayed + m.clone().mul_scalar((-self.lr / bc1) as f32) / denom;
+        self.optim.state.insert(key, Moments { exp_avg: m, exp_avg_sq: v });
+        let mut out = Tensor::from_inner(updated.reshape(shape));
+        if require_grad {
+            out = out.require_grad();
+        }
+        Param::from_mapped_value(id, out, mapper)
+    }
+}

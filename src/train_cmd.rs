@@ -1,0 +1,207 @@
+//! `hlcf train-localizer`: train the Frustum PointNet on KITTI ground truth (crates/train).
+
+use crate::device::DeviceChoice;
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use std::path::PathBuf;
+use std::sync::Arc;
+use train::dataset::{root_samples, DatasetConfig};
+use train::run::{EpochRecord, Event, Output, Run, RunConfig};
+use train::schedule::ScheduleConfig;
+use train::OptimConfig;
+
+#[derive(Parser)]
+pub struct Args {
+    /// KITTI root (the folder holding `training/`).
+    #[arg(long)]
+    data: PathBuf,
+    /// ImageSets file of the training frames (frames without a point cloud are counted and skipped).
+    #[arg(long)]
+    split: PathBuf,
+    /// ImageSets file of the validation frames.
+    #[arg(long)]
+    val_split: PathBuf,
+    /// Output folder: last.safetensors (weights, optimizer state, run state; written atomically
+    /// after every epoch), best.safetensors (the weights of the best validation IoU_3D, for
+    /// `hlcf fuse --localizer`), metrics.jsonl, curve.png.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    epochs: usize,
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// `auto`: a hardware GPU when there is one, else the CPU (a software Vulkan such as lavapipe
+    /// is not taken: it trains far slower than the CPU backend); `gpu`: any wgpu device,
+    /// lavapipe included; `cpu`.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    device: DeviceChoice,
+    /// Go on from `OUT/last.safetensors` (the same settings as the run that wrote it).
+    #[arg(long)]
+    resume: bool,
+    /// `fixed` (the release's loss with its bugs fixed) or `release` (bug for bug).
+    #[arg(long, default_value = "fixed")]
+    loss: String,
+    /// `release` (the paper's localizer) or `tiny` (a narrow one for smoke tests).
+    #[arg(long, default_value = "release")]
+    net: String,
+    /// Start from these weights (safetensors or the release's .pth) instead of random ones.
+    #[arg(long, conflicts_with = "resume")]
+    init: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Train without the augmentation (object noise, flip, scale, shuffle).
+    #[arg(long)]
+    no_augment: bool,
+    /// Base learning rate (the release: 5e-4).
+    #[arg(long, default_value_t = 5e-4)]
+    lr: f64,
+    /// Warm-up iterations (the release: 1000).
+    #[arg(long, default_value_t = 1000)]
+    warmup: u64,
+}
+
+/// The device for training: see `Args::device`.
+fn training_device(choice: DeviceChoice) -> Result<(burn::tensor::Device, Arc<dyn fusion::sampling::SamplingOps + Send + Sync>, String)> {
+    let cpu = || -> (burn::tensor::Device, Arc<dyn fusion::sampling::SamplingOps + Send + Sync>, String) {
+        (burn::tensor::Device::flex(), Arc::new(fusion::sampling::CpuSamplingOps), "the CPU (flex)".into())
+    };
+    let ctx = match choice {
+        DeviceChoice::Cpu => return Ok(cpu()),
+        DeviceChoice::Gpu => crate::device::gpu_context(choice, "training")?,
+        DeviceChoice::Auto => match crate::device::gpu_context(choice, "training")? {
+            Some(ctx) if ctx.info.device_type == wgpu::DeviceType::Cpu => {
+                eprintln!("notice: the only GPU is a software one ({}); training runs on the CPU (--device gpu to use it)", ctx.describe());
+                None
+            }
+            other => other,
+        },
+    };
+    let Some(ctx) = ctx else { return Ok(cpu()) };
+    let device = crate::device::burn_device_on(Some(&ctx), choice)?;
+    if !crate::device::is_gpu(&device) {
+        return Ok(cpu());
+    }
+    let what = ctx.describe();
+    Ok((device, Arc::new(gpu::GpuSamplingOps::new(ctx)), what))
+}
+
+pub fn run(args: Args) -> Result<()> {
+    if args.batch == 0 || args.epochs == 0 {
+        bail!("--batch and --epochs must be at least 1");
+    }
+    let config = RunConfig {
+        net: args.net.clone(),
+        batch: args.batch,
+        loss: args.loss.clone(),
+        seed: args.seed,
+        augment: !args.no_augment,
+        schedule: ScheduleConfig { base_lr: args.lr, warmup_iters: args.warmup, ..ScheduleConfig::default() },
+    };
+    let net_cfg = config.net_config()?;
+    config.loss_kind()?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create the output folder", args.out.display()))?;
+    let out = Output { dir: args.out.clone() };
+    if !args.resume && out.last().exists() {
+        bail!("{} exists: pass --resume to go on with that run, or choose another --out", out.last().display());
+    }
+
+    let root = kitti::KittiRoot::new(&args.data)?;
+    let point_ops = fusion::point_ops::CpuPointOps;
+    let read = |split: &PathBuf, cfg: DatasetConfig, what: &str| -> Result<Vec<train::dataset::Sample>> {
+        let ids = kitti::read_split(split)?;
+        let set = root_samples(&root, &ids, &cfg, &point_ops);
+        for (id, e) in &set.failed {
+            eprintln!("warning: {what} frame {id}: {e}; skipped");
+        }
+        eprintln!(
+            "{what}: {} frustums from {} frames ({} frames of {} have no point cloud here)",
+            set.samples.len(),
+            set.frames,
+            set.absent,
+            split.display()
+        );
+        Ok(set.samples)
+    };
+    let train_set = read(&args.split, DatasetConfig { seed: args.seed, ..DatasetConfig::train() }, "train")?;
+    let val_set = read(&args.val_split, DatasetConfig { seed: args.seed, ..DatasetConfig::val() }, "val")?;
+    if train_set.is_empty() {
+        bail!("{}: no training frustums (no frame of the split has a point cloud and labelled objects)", args.split.display());
+    }
+
+    let (device, ops, what) = training_device(args.device)?;
+    eprintln!("training on {what}");
+    let optim = OptimConfig { lr: args.lr, ..OptimConfig::default() };
+    let mut run = if args.resume {
+        let r = Run::resume(&out.last(), &config, optim, &device)?;
+        eprintln!("resuming {} after epoch {}", out.last().display(), r.state.epochs_done);
+        r
+    } else {
+        let net = match &args.init {
+            Some(w) => {
+                let bytes = crate::device::weights_bytes(w, weights_convert::Model::FrustumPointNetRelease, None)?;
+                let what = w.display().to_string();
+                let loc = models::frustum_pointnet::FrustumPointNet::load_bytes(net_cfg.clone(), bytes, &what, &device, ops.clone())?;
+                loc.net().clone()
+            }
+            None => {
+                // the random start depends on --seed only
+                device.seed(args.seed);
+                models::frustum_pointnet::FrustumPointNetNet::init(&net_cfg, &device)
+            }
+        };
+        Run::new(config, net, optim, &device)?
+    };
+
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} {msg}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    let mut on = |e: Event| match e {
+        Event::EpochStart { epoch, batches } => {
+            bar.reset();
+            bar.set_length(batches as u64);
+            bar.set_prefix(format!("{}/{}", epoch + 1, args.epochs));
+        }
+        Event::Step { loss, frustums_per_s, .. } => {
+            bar.set_message(format!("loss {loss:.4}  {frustums_per_s:.1} frustums/s"));
+            bar.inc(1);
+        }
+        Event::Epoch(r) => {
+            bar.println(epoch_line(r));
+        }
+    };
+    let res = run.train(args.epochs, &train_set, &val_set, &out, ops.as_ref(), &mut on);
+    bar.finish_and_clear();
+    // the curve of whatever finished, even when an epoch failed
+    if !run.state.history.is_empty() {
+        let png = crate::viz::training_curve(&run.state.history);
+        kitti::write_atomic(&out.dir.join("curve.png"), &png)?;
+    }
+    res?;
+    match run.state.best_iou_3d {
+        Some(b) => eprintln!("done: best validation IoU_3D {b:.4} in {}", out.best().display()),
+        None => eprintln!("done (no validation frustums: no best checkpoint)"),
+    }
+    Ok(())
+}
+
+fn epoch_line(r: &EpochRecord) -> String {
+    let class = |c: usize| match r.val.class_mean_iou_3d[c] {
+        Some(v) => format!("{v:.3}"),
+        None => "-".into(),
+    };
+    format!(
+        "epoch {:>3}: loss {:.4}  lr {:.2e}  {:.1} frustums/s  val IoU_3D {:.4} (Ped {} Cyc {} Car {}){}",
+        r.epoch + 1,
+        r.loss,
+        r.lr,
+        r.frustums_per_s,
+        r.val.mean_iou_3d,
+        class(0),
+        class(1),
+        class(2),
+        if r.best { "  best" } else { "" }
+    )
+}
