@@ -124,6 +124,7 @@ pub fn run(args: Args) -> Result<()> {
     };
     let train_set = read(&args.split, DatasetConfig { seed: args.seed, ..DatasetConfig::train() }, "train")?;
     let val_set = read(&args.val_split, DatasetConfig { seed: args.seed, ..DatasetConfig::val() }, "val")?;
+    let fit_check = read(&args.split, DatasetConfig { seed: args.seed, ..DatasetConfig::val() }, "train objects (unjittered, for the fit check)")?;
     if train_set.is_empty() {
         bail!("{}: no training frustums (no frame of the split has a point cloud and labelled objects)", args.split.display());
     }
@@ -168,10 +169,11 @@ pub fn run(args: Args) -> Result<()> {
             bar.set_message(format!("loss {loss:.4}  {frustums_per_s:.1} frustums/s"));
             bar.inc(1);
         }
-        Event::Epoch(r) => {
-            bar.println(epoch_line(r));
-        }
+        // a hidden bar (stderr not a terminal) prints nothing: the epoch lines go to stderr then
+        Event::Epoch(r) if bar.is_hidden() => eprintln!("{}", epoch_line(r)),
+        Event::Epoch(r) => bar.println(epoch_line(r)),
     };
+    run.fit_check = fit_check;
     let res = run.train(args.epochs, &train_set, &val_set, &out, ops.as_ref(), &mut on);
     bar.finish_and_clear();
     // the curve of whatever finished, even when an epoch failed
@@ -192,8 +194,12 @@ fn epoch_line(r: &EpochRecord) -> String {
         Some(v) => format!("{v:.3}"),
         None => "-".into(),
     };
+    let fit = match &r.fit {
+        Some(f) => format!("  train objects IoU_3D {:.4} (Car {})", f.mean_iou_3d, f.class_mean_iou_3d[2].map_or("-".into(), |v| format!("{v:.3}"))),
+        None => String::new(),
+    };
     format!(
-        "epoch {:>3}: loss {:.4}  lr {:.2e}  {:.1} frustums/s  val IoU_3D {:.4} (Ped {} Cyc {} Car {}){}",
+        "epoch {:>3}: loss {:.4}  lr {:.2e}  {:.1} frustums/s  val IoU_3D {:.4} (Ped {} Cyc {} Car {}){fit}{}",
         r.epoch + 1,
         r.loss,
         r.lr,

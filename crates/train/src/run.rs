@@ -99,6 +99,10 @@ pub struct EpochRecord {
     pub seconds: f64,
     pub frustums_per_s: f64,
     pub val: ValMetrics,
+    /// The same metrics on one unjittered copy of each training object (how well the network
+    /// fits what it trains on), when [`Run::fit_check`] holds them.
+    #[serde(default)]
+    pub fit: Option<ValMetrics>,
     /// Whether this epoch's weights became `best.safetensors`.
     pub best: bool,
 }
@@ -233,6 +237,8 @@ pub struct Run {
     pub trainer: Trainer,
     pub state: RunState,
     pub augment: AugmentConfig,
+    /// Unjittered copies of the training objects, evaluated after every epoch (may be empty).
+    pub fit_check: Vec<Sample>,
 }
 
 impl Run {
@@ -243,7 +249,7 @@ impl Run {
         let schedule = Schedule::new(config.schedule.clone());
         let trainer = Trainer::new(net_cfg, net, optim, device);
         let state = RunState { config, epochs_done: 0, iters: 0, schedule, best_iou_3d: None, history: Vec::new() };
-        Ok(Run { trainer, state, augment: AugmentConfig::default() })
+        Ok(Run { trainer, state, augment: AugmentConfig::default(), fit_check: Vec::new() })
     }
 
     /// The run saved in `path` (a `last.safetensors`); `config` must be the one it was started with.
@@ -270,7 +276,7 @@ impl Run {
         let mut trainer = Trainer::new(net_cfg, loaded.net, optim, device);
         trainer.optim.step = step;
         trainer.optim.state = loaded.moments;
-        Ok(Run { trainer, state, augment: AugmentConfig::default() })
+        Ok(Run { trainer, state, augment: AugmentConfig::default(), fit_check: Vec::new() })
     }
 
     fn save(&self, path: &Path, with_optim: bool) -> Result<(), Error> {
@@ -328,6 +334,13 @@ impl Run {
             let eval_net = self.trainer.net().valid();
             let ious = evaluate(&net_cfg, &eval_net, val, cfg.batch, cfg.seed, ops, &self.trainer.device().clone().inner())?;
             let val_metrics = ValMetrics::from_ious(&ious);
+            let fit = match self.fit_check.is_empty() {
+                true => None,
+                false => {
+                    let d = self.trainer.device().clone().inner();
+                    Some(ValMetrics::from_ious(&evaluate(&net_cfg, &eval_net, &self.fit_check, cfg.batch, cfg.seed, ops, &d)?))
+                }
+            };
             let nb = batches.len() as f64;
             let best = !val.is_empty() && self.state.best_iou_3d.is_none_or(|b| val_metrics.mean_iou_3d > b);
             if !val.is_empty() {
@@ -346,6 +359,7 @@ impl Run {
                 seconds,
                 frustums_per_s: train.len() as f64 / seconds,
                 val: val_metrics,
+                fit,
                 best,
             };
             self.state.history.push(record);

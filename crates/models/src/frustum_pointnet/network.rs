@@ -64,7 +64,9 @@ pub fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
         let centred = x - mean.clone();
         let var = centred.clone().powi_scalar(2).mean_dim(1).mean_dim(0);
         let (gamma, beta) = (gamma.unsqueeze_dim::<3>(0), beta.unsqueeze_dim::<3>(0));
-        let y = (centred / var.clone().add_scalar(bn.epsilon).sqrt() * gamma + beta).reshape([m, c]);
+        // one pass over the rows for the scale: gamma / std is per channel
+        let scale = gamma / var.clone().add_scalar(bn.epsilon).sqrt();
+        let y = (centred * scale + beta).reshape([m, c]);
         let unbiased = if m > 1 { var.detach().mul_scalar(m as f64 / (m - 1) as f64) } else { var.detach() };
         let mom = bn.momentum;
         let rm = bn.running_mean.value_sync().to_device(&device);
@@ -75,7 +77,7 @@ pub fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
     } else {
         let rm = bn.running_mean.value().to_device(&device).unsqueeze_dim::<2>(0);
         let rv = bn.running_var.value().to_device(&device).unsqueeze_dim::<2>(0);
-        (x - rm) / rv.add_scalar(bn.epsilon).sqrt() * gamma + beta
+        (x - rm) * (gamma / rv.add_scalar(bn.epsilon).sqrt()) + beta
     }
 }
 
