@@ -124,6 +124,9 @@ pub fn run(args: Args) -> Result<()> {
     };
     let train_set = read(&args.split, DatasetConfig { seed: args.seed, ..DatasetConfig::train() }, "train")?;
     let val_set = read(&args.val_split, DatasetConfig { seed: args.seed, ..DatasetConfig::val() }, "val")?;
+    // the comparison with the geometric baseline: one JITTERED copy of each val object (as a 2D
+    // detector would give the boxes), seeded apart from the training copies
+    let jittered_val = read(&args.val_split, DatasetConfig { copies: 1, seed: args.seed ^ 0x5eed, ..DatasetConfig::train() }, "val (jittered 2D boxes, for the baseline comparison)")?;
     let fit_check = read(&args.split, DatasetConfig { seed: args.seed, ..DatasetConfig::val() }, "train objects (unjittered, for the fit check)")?;
     if train_set.is_empty() {
         bail!("{}: no training frustums (no frame of the split has a point cloud and labelled objects)", args.split.display());
@@ -184,8 +187,54 @@ pub fn run(args: Args) -> Result<()> {
     res?;
     match run.state.best_iou_3d {
         Some(b) => eprintln!("done: best validation IoU_3D {b:.4} in {}", out.best().display()),
-        None => eprintln!("done (no validation frustums: no best checkpoint)"),
+        None => {
+            eprintln!("done (no validation frustums: no best checkpoint)");
+            return Ok(());
+        }
     }
+    compare_with_baseline(&root, &out, &net_cfg, &jittered_val, &device, ops)
+}
+
+/// The best checkpoint and the geometric baseline on the val objects with jittered 2D boxes,
+/// through the localizer interface of Detection Recovery: IoU_3D per class, printed and written
+/// to OUT/comparison.json.
+fn compare_with_baseline(
+    root: &kitti::KittiRoot,
+    out: &Output,
+    net_cfg: &models::frustum_pointnet::FrustumPointNetConfig,
+    samples: &[train::dataset::Sample],
+    device: &burn::tensor::Device,
+    ops: Arc<dyn fusion::sampling::SamplingOps + Send + Sync>,
+) -> Result<()> {
+    let mut frames = train::run::FrameGeometry::new();
+    for s in samples {
+        if !frames.contains_key(&s.frame) {
+            let left = root.left_size(&s.frame)?;
+            let right = root.right_size(&s.frame)?.unwrap_or(left);
+            frames.insert(s.frame.clone(), (root.calib(&s.frame)?, left, right));
+        }
+    }
+    let bytes = train::checkpoint::strip_optimizer(std::fs::read(out.best())?, &out.best().display().to_string())?;
+    let trained = models::frustum_pointnet::FrustumPointNet::load_bytes(
+        net_cfg.clone(),
+        bytes,
+        &out.best().display().to_string(),
+        &device.clone().inner(),
+        ops,
+    )?;
+    let baseline = fusion::localizer::GeometricBaseline::default();
+    let a = train::run::ValMetrics::from_ious(&train::run::localizer_ious(&trained, samples, &frames)?);
+    let b = train::run::ValMetrics::from_ious(&train::run::localizer_ious(&baseline, samples, &frames)?);
+    let cell = |v: Option<f32>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+    eprintln!("val objects with jittered 2D boxes, mean IoU_3D (share above 0.5/0.5/0.7):");
+    for (name, m) in [("trained localizer", &a), ("geometric baseline", &b)] {
+        let c: Vec<String> = (0..3)
+            .map(|k| format!("{} {} ({})", ["Ped", "Cyc", "Car"][k], cell(m.class_mean_iou_3d[k]), cell(m.class_hit_rate[k])))
+            .collect();
+        eprintln!("  {name:<18} all {:.3}  {}", m.mean_iou_3d, c.join("  "));
+    }
+    let json = serde_json::json!({ "objects": samples.len(), "trained": a, "geometric_baseline": b });
+    kitti::write_atomic(&out.dir.join("comparison.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
     Ok(())
 }
 

@@ -73,6 +73,11 @@ fn trains_writes_its_files_and_reports_the_bad_frame() {
     assert!(m.iter().all(|r| r["loss"].as_f64().unwrap().is_finite()));
     let png = image::open(out.join("curve.png")).unwrap();
     assert_eq!((png.width(), png.height()), (1000, 420));
+    // the best weights against the geometric baseline on the jittered val objects
+    assert!(err.contains("geometric baseline"), "{err}");
+    let cmp: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("comparison.json")).unwrap()).unwrap();
+    assert_eq!(cmp["trained"]["class_objects"][2].as_u64(), Some(7), "{cmp}");
+    assert_eq!(cmp["geometric_baseline"]["class_objects"][2].as_u64(), Some(7), "{cmp}");
     for f in ["last.safetensors", "best.safetensors"] {
         assert!(out.join(f).is_file(), "{f}");
     }

@@ -103,7 +103,8 @@ mod tests {
             seg.push(target.contains(nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)) as u8);
             points.push(p);
         }
-        Sample { frame: "x".into(), object: 0, class: Class::Car, points, seg, target, yaw: 0.0 }
+        let b = geometry::Box2d { x1: 0.0, y1: 0.0, x2: 10.0, y2: 10.0 };
+        Sample { frame: "x".into(), object: 0, class: Class::Car, points, seg, target, yaw: 0.0, left: b, right: b }
     }
 
     #[test]

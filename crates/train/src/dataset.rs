@@ -27,6 +27,9 @@ pub struct Sample {
     pub target: Box3d,
     /// The frustum frame's yaw (LiDAR frame).
     pub yaw: f64,
+    /// The (jittered) left and right image boxes the frustum was cut with (not enlarged).
+    pub left: Box2d,
+    pub right: Box2d,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -110,6 +113,8 @@ pub fn frame_samples(
             seg: inside.iter().map(|&b| (b >= 0) as u8).collect(),
             target: to_frustum_frame(&gt, yaw),
             yaw,
+            left: l,
+            right: r,
         });
     }
     out

@@ -377,3 +377,40 @@ impl Run {
         Ok(())
     }
 }
+
+/// What a localizer needs of a frame besides the frustum: its calibration and image sizes.
+pub type FrameGeometry = std::collections::HashMap<String, (geometry::Calib, geometry::ImageSize, geometry::ImageSize)>;
+
+/// Each sample's IoU_3D through the [`fusion::localizer::Localizer`] interface that Detection
+/// Recovery uses (one batch per frame), for any localizer: the trained network or the geometric
+/// baseline. No box counts as IoU 0.
+pub fn localizer_ious(loc: &dyn fusion::localizer::Localizer, samples: &[Sample], frames: &FrameGeometry) -> Result<Vec<(Class, f64)>, Error> {
+    let mut out = Vec::with_capacity(samples.len());
+    let mut i = 0;
+    while i < samples.len() {
+        let frame = &samples[i].frame;
+        let j = i + samples[i..].iter().take_while(|s| &s.frame == frame).count();
+        let Some((calib, left_size, right_size)) = frames.get(frame) else {
+            return Err(Error::Train(format!("frame {frame}: no calibration given")));
+        };
+        let fr: Vec<fusion::localizer::Frustum> = samples[i..j]
+            .iter()
+            .map(|s| fusion::localizer::Frustum {
+                points: s.points.clone(),
+                class: s.class,
+                left: s.left,
+                right: s.right,
+                left_size: *left_size,
+                right_size: *right_size,
+                yaw: s.yaw,
+                calib,
+            })
+            .collect();
+        let boxes = loc.localize_batch(&fr).map_err(|e| Error::Train(format!("frame {frame}: {e}")))?;
+        for (s, b) in samples[i..j].iter().zip(boxes) {
+            out.push((s.class, b.map_or(0.0, |b| iou_3d(&b, &s.target))));
+        }
+        i = j;
+    }
+    Ok(out)
+}
