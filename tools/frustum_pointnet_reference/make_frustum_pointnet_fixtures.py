@@ -13,7 +13,8 @@ from the release's model config on the CPU, with mmcv-lite and the stand-in
                              intermediate
   train_release.safetensors  five training steps of the release's loss()
                              (AdamW, grad clip 10), per-step draws and losses,
-                             the final state_dict
+                             the final state_dict; the first step's losses and
+                             gradient norms under the fixed loss
   manifest.json              frames, objects, seeds, versions, shapes, sha256
 
 Run by a maintainer, not by CI (see README.md beside this file):
@@ -690,6 +691,112 @@ def train_steps(model, cfg, frustums, seed):
     return tensors, steps, opt_info
 
 
+# ------------------------------------------------------- the fixed loss ----
+def fixed_loss(self, batch_inputs_dict, batch_data_samples, **kwargs):
+    """hlcf's `LossKind::Fixed` written from its specification (crates/train
+    /src/loss.rs), on the release's own training forward: the release's eight
+    terms and weights with its three bugs fixed: cross-entropy on the raw
+    size and heading logits (no softmax first), the heading-residual target
+    wrapped to [-pi, pi) before normalising, and the corner loss on the
+    de-normalised box (anchor * (1 + residual), bin + residual * pi / bins)
+    against the ground truth and the ground truth turned by pi."""
+    import torch.nn.functional as F
+    from mmdet3d.structures import LiDARInstance3DBoxes
+    (sampled, _one_hot, seg_logits, seg_center, tnet_center, res_center,
+     size_reg, size_logits, head_reg, head_logits) = self._forward(
+         batch_inputs_dict, batch_data_samples, train=True)
+    B = seg_logits.shape[0]
+    A = len(self.anchors)
+    H = len(self.rotations)
+    rows = torch.arange(B)
+    seg_t = torch.stack([d.gt_pts_seg.pts_semantic_mask[sampled[i]]
+                         for i, d in enumerate(batch_data_samples)]).long()
+    gt = torch.cat([d.gt_instances_3d.bboxes_3d.tensor[0:1]
+                    for d in batch_data_samples])
+    labels = torch.cat([d.gt_instances_3d.labels_3d[0:1]
+                        for d in batch_data_samples])
+    beta = 1.0 / 9.0
+
+    def sl1(d):
+        d = d.abs()
+        return torch.where(d < beta, 0.5 * d * d / beta, d - 0.5 * beta)
+
+    anchors = seg_logits.new_tensor(self.anchors)            # [A, 3]
+    bins = seg_logits.new_tensor(self.rotations)             # [H]
+    centre_tnet = seg_center + tnet_center
+    centre = centre_tnet + res_center
+    cgt = gt[:, :3]
+    loss_seg = F.cross_entropy(seg_logits, seg_t)
+    loss_tnet = 5.0 * sl1(centre_tnet - cgt).mean()
+    loss_center = 1.0 * sl1(centre - cgt).mean()
+    size_reg = size_reg.view(B, A, 3)
+    size_t = (gt[:, None, 3:6] - anchors[None]) / anchors[None]
+    w = torch.zeros(B, A, 3)
+    w[rows, labels] = 1
+    loss_size_reg = 5.0 * (sl1(size_reg - size_t) * w).sum() / w.sum()
+    loss_size_cls = 1.0 * F.cross_entropy(size_logits, labels)
+    two_pi = 2 * np.pi
+
+    def wrap(v):
+        return v - torch.floor(v / two_pi + 0.5) * two_pi
+
+    g = wrap(gt[:, 6])
+    per = two_pi / H
+    head_cls = (torch.remainder(g + np.pi + per / 2, two_pi) / per).long()
+    head_cls = head_cls.clamp(max=H - 1)
+    head_t = wrap(g[:, None] - bins[None]) / (np.pi / H)
+    hw = torch.zeros(B, H)
+    hw[rows, head_cls] = 1
+    loss_heading_reg = 10.0 * (sl1(head_reg - head_t) * hw).sum() / hw.sum()
+    loss_heading_cls = 1.0 * F.cross_entropy(head_logits, head_cls)
+    dims = anchors[labels] * (1 + size_reg[rows, labels])
+    yaw = bins[head_cls] + head_reg[rows, head_cls] * (np.pi / H)
+    pred = LiDARInstance3DBoxes(torch.cat([centre, dims, yaw[:, None]], 1))
+    turned = gt.clone()
+    turned[:, 6] = turned[:, 6] + np.pi
+    cp = pred.corners
+    d0 = ((cp - LiDARInstance3DBoxes(gt).corners) ** 2).sum(-1).sqrt().sum(-1)
+    d1 = ((cp - LiDARInstance3DBoxes(turned).corners) ** 2).sum(-1).sqrt().sum(-1)
+    loss_corner = 0.1 * torch.minimum(d0, d1).mean()
+    return dict(loss_seg=loss_seg, loss_tnet=loss_tnet, loss_center=loss_center,
+                loss_size_reg=loss_size_reg, loss_size_cls=loss_size_cls,
+                loss_heading_reg=loss_heading_reg,
+                loss_heading_cls=loss_heading_cls, loss_corner=loss_corner)
+
+
+def fixed_step1(model, frustums, seed):
+    """The first training step's loss terms and gradient norms under the fixed
+    loss (same weights, batch and draws as the release's first step)."""
+    import types
+    model.train()
+    for mod in model.modules():
+        if isinstance(mod, torch.nn.Dropout):
+            mod.p = 0.0
+    release_loss = model.loss
+    model.loss = types.MethodType(fixed_loss, model)
+    try:
+        inputs, samples = make_samples(frustums, with_gt=True)
+        model.zero_grad()
+        _, losses = run_forward(model, frustums, inputs, samples,
+                                seed + 1000 + 1, 'loss')
+    finally:
+        model.loss = release_loss
+    assert list(losses) == LOSS_NAMES, list(losses)
+    total, _ = model.parse_losses(losses)
+    total.backward()
+    out = {f'fixed_step1.{k}': losses[k].detach().reshape(1) for k in LOSS_NAMES}
+    out['fixed_step1.loss_total'] = total.detach().reshape(1)
+    sq = 0.0
+    for k, prm in model.named_parameters():
+        if prm.grad is not None:
+            n = prm.grad.detach().norm()
+            out[f'fixed_step1.grad_norm.{k}'] = n.reshape(1)
+            sq += float(n) ** 2
+    out['fixed_step1.grad_norm'] = torch.tensor([sq ** 0.5])
+    model.zero_grad()
+    return out
+
+
 # ----------------------------------------------------------------- main ----
 def sha256(path):
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
@@ -776,7 +883,11 @@ def main():
         batch_ids = pick_train_batch(frustums)
         tb = [frustums[i] for i in batch_ids]
         model.load_state_dict(init_sd)
+        model.load_state_dict(init_sd)
+        fixed = fixed_step1(model, tb, args.seed)
+        model.load_state_dict(init_sd)
         ts, steps, opt_info = train_steps(model, cfg, tb, args.seed)
+        ts.update(fixed)
         for j, f in enumerate(tb):
             ts[f'raw_points.{j}'] = torch.from_numpy(f['points'])
             ts[f'pts_semantic_mask.{j}'] = torch.from_numpy(
@@ -800,6 +911,11 @@ def main():
             loss="the release's FrustumPointNet.loss() unchanged; total = "
             "mmengine BaseModel.parse_losses (sum of the 8 terms in dict "
             "order)",
+            fixed_step1="fixed_step1.*: from the initial weights, the first "
+            "step's batch and draws, the loss terms and per-parameter "
+            "gradient norms (before clipping) of fixed_loss() (hlcf's "
+            "LossKind::Fixed written from its specification; no optimizer "
+            "step)",
             optimizer=opt_info,
             lr_schedule='none (constant lr; the release config warms up '
             'linearly from 0.001x over 1000 iterations, not applied here)',

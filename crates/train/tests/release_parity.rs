@@ -1,6 +1,7 @@
 //! TRAINING parity with the release: from the same initial weights, on the same fixed batch of 8
-//! real frustums (dropout off, the reference's point draws replayed), the release's loss
-//! unchanged, a training step gives PyTorch's forward, loss terms and gradients
+//! real frustums (dropout off, the reference's point draws replayed), with the release's loss
+//! unchanged and with the fixed loss, a training step gives PyTorch's forward, loss terms and
+//! gradients
 //! (tests/fixtures/frustum_pointnet/train_release.safetensors, written by
 //! tools/frustum_pointnet_reference/make_frustum_pointnet_fixtures.py). On Burn's CPU backend.
 
@@ -61,6 +62,17 @@ fn cancelled_by_batch_norm(key: &str) -> bool {
 /// reference's draws cannot be replayed any more.
 #[test]
 fn the_first_adamw_step_matches_the_release() {
+    first_step(LossKind::Release, "step1");
+}
+
+/// The same step under the FIXED loss, against the generator's PyTorch implementation of it
+/// (`fixed_loss` in the generator, written from its specification; autograd for the gradients).
+#[test]
+fn the_first_step_of_the_fixed_loss_matches_pytorch() {
+    first_step(LossKind::Fixed, "fixed_step1");
+}
+
+fn first_step(kind: LossKind, prefix: &str) {
     let t = read_safetensors(&dir().join("train_release.safetensors"));
     let cfg = release_config();
     let b = t["one_hot"].shape[0];
@@ -75,20 +87,22 @@ fn the_first_adamw_step_matches_the_release() {
 
     let mut trainer = Trainer::new(cfg.clone(), initial_net(&cfg), OptimConfig::default(), &Device::flex());
     trainer.record_grad_norms = true;
-    let p = |k: &str| format!("step1.{k}");
-    let initial = rows_u32(&t[&p("sampled_indices")]);
-    let mut draws = ReplayDraws { initial: initial.clone(), object: rows_u32(&t[&p("seg_choice")]) };
+    // the draws (and so the forward) are the release's first step's in both cases
+    let d = |k: &str| format!("step1.{k}");
+    let p = |k: &str| format!("{prefix}.{k}");
+    let initial = rows_u32(&t[&d("sampled_indices")]);
+    let mut draws = ReplayDraws { initial: initial.clone(), object: rows_u32(&t[&d("seg_choice")]) };
     let batch = Batch::draw(&frustums, one_hot.clone(), cfg.max_points, &mut draws).unwrap();
     let seg: Vec<u8> =
         initial.iter().enumerate().flat_map(|(j, idx)| idx.iter().map(|&k| masks[j][k as usize] as u8).collect::<Vec<_>>()).collect();
     let targets = Targets { seg, boxes, labels };
-    let r = trainer.step(&batch, &targets, LossKind::Release, 5e-4, &mut draws, &CpuSamplingOps).expect("step");
+    let r = trainer.step(&batch, &targets, kind, 5e-4, &mut draws, &CpuSamplingOps).expect("step");
 
     // the training-mode forward (BatchNorm on batch statistics)
-    assert_eq!(r.forward.s, t[&p("num_seg_points")].to_i64()[0] as usize, "points drawn for the box net");
+    assert_eq!(r.forward.s, t[&d("num_seg_points")].to_i64()[0] as usize, "points drawn for the box net");
     for (name, ours) in [("seg_center", &r.forward.seg_center), ("tnet_center", &r.forward.tnet_center), ("outputs", &r.forward.outputs)] {
         let v = ours.clone().into_data().try_to_vec::<f32>().unwrap();
-        let (rel, abs) = rel_err(&v, &t[&p(name)].to_f32());
+        let (rel, abs) = rel_err(&v, &t[&d(name)].to_f32());
         eprintln!("{name}: rel {rel:.2e} abs {abs:.2e}");
         assert!(rel <= TOL, "{name}: relative error {rel:.2e}");
     }
@@ -109,7 +123,7 @@ fn the_first_adamw_step_matches_the_release() {
     let (mut compared, mut cancelled) = (0, 0);
     for (path, g) in &r.param_grad_norms {
         let key = release_name(path);
-        let th = t.get(&format!("step1.grad_norm.{key}")).unwrap_or_else(|| panic!("{key}: no gradient in the release")).to_f32()[0];
+        let th = t.get(&p(&format!("grad_norm.{key}"))).unwrap_or_else(|| panic!("{key}: no gradient in the release")).to_f32()[0];
         if cancelled_by_batch_norm(&key) {
             assert!(*g < 1e-3 * r.grad_norm.max(1.0) && th < 1e-3, "{key}: should be ~0, ours {g:e} release {th:e}");
             cancelled += 1;
@@ -123,7 +137,7 @@ fn the_first_adamw_step_matches_the_release() {
     }
     eprintln!("per-parameter gradient norms: {compared} compared, worst relative error {:.2e} ({})", worst.0, worst.1);
     // every parameter the release has a gradient for, and no other
-    let theirs = t.keys().filter(|k| k.starts_with("step1.grad_norm.")).count();
+    let theirs = t.keys().filter(|k| k.starts_with(&p("grad_norm."))).count();
     assert_eq!(compared + cancelled, theirs, "{compared} compared + {cancelled} cancelled by BatchNorm");
     assert!(worst.0 <= GRAD_TOL, "gradient of {}: relative error {:.2e}", worst.1, worst.0);
 }
