@@ -3,27 +3,17 @@
 //! the frustum's axis, jittered copies that differ, and the same samples on every run.
 
 use fusion::point_ops::CpuPointOps;
-use geometry::{Box2d, Box3d, Class};
-use train::dataset::{frame_samples, DatasetConfig, Sample};
+use geometry::{Box3d, Class};
+use train::dataset::{root_samples, DatasetConfig, Sample};
 
 fn samples(cfg: &DatasetConfig) -> Vec<Sample> {
     let root = match testdata::shared("data/kitti") {
         Some(p) => kitti::KittiRoot::new(&p).unwrap(),
         None => kitti::KittiRoot::new(&testdata::sample_root()).unwrap(),
     };
-    let mut out = Vec::new();
-    for id in root.frame_ids().unwrap() {
-        let (Ok(points), Ok(Some(labels))) = (root.points(&id), root.labels(&id)) else { continue };
-        let calib = root.calib(&id).unwrap();
-        let left = root.left_size(&id).unwrap();
-        // KITTI's two colour cameras have the same image size
-        let right = root.right_size(&id).unwrap().unwrap_or(left);
-        let points = kitti::fov_filter(&kitti::range_filter(&points, &kitti::POINT_CLOUD_RANGE), &calib, left);
-        let objects: Vec<(Class, Box2d, Box3d)> =
-            labels.iter().filter_map(|o| Some((o.class()?, o.bbox, o.box3d(&calib)))).collect();
-        out.extend(frame_samples(&id, &calib, &points, &objects, right, cfg, &CpuPointOps));
-    }
-    out
+    let set = root_samples(&root, &root.frame_ids().unwrap(), cfg, &CpuPointOps);
+    assert!(set.failed.is_empty() && set.absent == 0, "{:?}", set.failed);
+    set.samples
 }
 
 /// Inside `b` (frustum frame) grown by `eps` metres.
