@@ -97,3 +97,41 @@ impl ModuleMapper for Update<'_> {
         Param::from_mapped_value(id, out, mapper)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, TensorData};
+
+    #[derive(Module, Debug)]
+    struct One {
+        w: Param<Tensor<1>>,
+    }
+
+    /// Three steps against torch.optim.AdamW (torch 2.1.2, CPU; the release's settings), bit for
+    /// bit. The third element's gradient is 1e-9: AdamW still moves it by the whole rate (the
+    /// reason five lockstep steps with the release are ill-conditioned); the fourth has none and
+    /// only decays.
+    #[test]
+    fn three_steps_match_torch_bit_for_bit() {
+        let dev = Device::flex().autodiff();
+        let w = Tensor::<1>::from_data(TensorData::new(vec![0.5f32, -1.0, 2.0, 0.25], [4]), &dev).require_grad();
+        let mut m = One { w: Param::from_tensor(w) };
+        let mut opt = AdamW::new(OptimConfig::default());
+        let grads = [[0.3f32, -2.0, 1e-9, 0.0], [-0.1, -1.5, 2e-9, 0.0], [0.2, 0.5, -1e-9, 0.0]];
+        // torch's parameters after each step
+        let want: [[f32; 4]; 3] = [
+            [0.49949750304222107, -0.9994949698448181, 1.9999445676803589, 0.24999874830245972],
+            [0.4992824196815491, -0.9989964365959167, 1.9998692274093628, 0.24999749660491943],
+            [0.498974472284317, -0.9986653923988342, 1.9998315572738647, 0.24999624490737915],
+        ];
+        for (g, want) in grads.iter().zip(want) {
+            let g = Tensor::<1>::from_data(TensorData::new(g.to_vec(), [4]), &dev);
+            let loss = (m.w.val() * g).sum();
+            let mut grads = GradientsParams::from_grads(loss.backward(), &m);
+            m = opt.step(5e-4, m, &mut grads);
+            let got: Vec<f32> = m.w.val().into_data().try_into_vec().unwrap();
+            assert_eq!(got, want.to_vec());
+        }
+    }
+}
