@@ -28,9 +28,7 @@ pub struct Frustum<'a> {
 impl Frustum<'_> {
     /// The class one-hot vector of THIS frustum (0 Pedestrian, 1 Cyclist, 2 Car).
     pub fn one_hot(&self) -> [f32; 3] {
-        let mut v = [0.0; 3];
-        v[self.class.index()] = 1.0;
-        v
+        self.class.one_hot()
     }
 }
 

@@ -21,6 +21,13 @@ impl Class {
         Self::ALL.get(i).copied()
     }
 
+    /// The class as the localizer's one-hot vector (index order: Pedestrian, Cyclist, Car).
+    pub fn one_hot(self) -> [f32; 3] {
+        let mut v = [0.0; 3];
+        v[self.index()] = 1.0;
+        v
+    }
+
     /// KITTI's type string.
     pub fn name(self) -> &'static str {
         match self {

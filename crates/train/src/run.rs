@@ -14,7 +14,7 @@ use burn::module::Module;
 use burn::tensor::Device;
 use fusion::sampling::SamplingOps;
 use geometry::{iou_3d, Class};
-use models::frustum_pointnet::{decode, Batch, FrustumPointNetConfig, FrustumPointNetNet, PointDraws, SeededDraws};
+use models::frustum_pointnet::{predictions, Batch, FrustumPointNetConfig, FrustumPointNetNet, PointDraws, SeededDraws};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
@@ -172,18 +172,12 @@ fn training_batch(
         segs.push(seg);
         boxes.push(b.to_f32());
     }
-    let one_hot = samples.iter().map(|s| one_hot(s.class)).collect();
+    let one_hot = samples.iter().map(|s| s.class.one_hot()).collect();
     let frustums: Vec<&[[f32; 5]]> = pts.iter().map(|p| p.as_slice()).collect();
     let mut rec = Recording { inner: draws, initial: Vec::new() };
     let batch = Batch::draw(&frustums, one_hot, cfg.max_points, &mut rec)?;
     let seg = rec.initial.iter().zip(&segs).flat_map(|(idx, s)| idx.iter().map(|&k| s[k as usize]).collect::<Vec<_>>()).collect();
     Ok((batch, Targets { seg, boxes, labels: samples.iter().map(|s| s.class.index()).collect() }))
-}
-
-fn one_hot(c: Class) -> [f32; 3] {
-    let mut v = [0.0; 3];
-    v[c.index()] = 1.0;
-    v
 }
 
 /// Each sample's IoU_3D with the network in eval mode (batches of `batch`, fixed draws).
@@ -197,17 +191,12 @@ pub fn evaluate(
     device: &Device,
 ) -> Result<Vec<(Class, f64)>, Error> {
     let mut out = Vec::with_capacity(samples.len());
-    let oc = cfg.output_channels();
     for (k, chunk) in samples.chunks(batch.max(1)).enumerate() {
         let frustums: Vec<&[[f32; 5]]> = chunk.iter().map(|s| s.points.as_slice()).collect();
         let mut draws = SeededDraws::new(mix(seed, 2, k as u64));
-        let b = Batch::draw(&frustums, chunk.iter().map(|s| one_hot(s.class)).collect(), cfg.max_points, &mut draws)?;
+        let b = Batch::draw(&frustums, chunk.iter().map(|s| s.class.one_hot()).collect(), cfg.max_points, &mut draws)?;
         let f = net.forward(cfg, &b, &mut draws, ops, device)?;
-        let read = |t: burn::tensor::Tensor<2>| t.into_data().try_into_vec::<f32>().map_err(|e| Error::Train(format!("{e:?}")));
-        let (seg, tnet, o) = (read(f.seg_center)?, read(f.tnet_center)?, read(f.outputs)?);
-        for (i, s) in chunk.iter().enumerate() {
-            let c3 = |v: &[f32]| [v[3 * i], v[3 * i + 1], v[3 * i + 2]];
-            let p = decode(cfg, c3(&seg), c3(&tnet), &o[i * oc..(i + 1) * oc]);
+        for (s, p) in chunk.iter().zip(predictions(cfg, f, chunk.len())?) {
             let iou = if p.bbox.is_finite() { iou_3d(&p.bbox, &s.target) } else { 0.0 };
             out.push((s.class, iou));
         }

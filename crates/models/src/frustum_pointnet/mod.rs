@@ -150,21 +150,24 @@ impl FrustumPointNet {
     /// Boxes for a batch of frustums (one each, in order), frustum frame.
     pub fn predict(&self, frustums: &[&[[f32; 5]]], one_hot: Vec<[f32; 3]>, draws: &mut dyn PointDraws) -> Result<Vec<Prediction>, Error> {
         let f = self.forward(frustums, one_hot, draws)?;
-        let read = |t: burn::tensor::Tensor<2>| {
-            let what = |e: &dyn std::fmt::Debug| Error::Backend(format!("reading the localizer's output: {e:?}"));
-            t.try_into_data().map_err(|e| what(&e))?.try_to_vec::<f32>().map_err(|e| what(&e))
-        };
-        let (seg, tnet, out) = crate::guarded("Frustum PointNet output", &self.device, || {
-            Ok((read(f.seg_center)?, read(f.tnet_center)?, read(f.outputs)?))
-        })?;
-        let oc = self.config.output_channels();
-        Ok((0..frustums.len())
-            .map(|i| {
-                let c3 = |v: &[f32]| [v[3 * i], v[3 * i + 1], v[3 * i + 2]];
-                decode(&self.config, c3(&seg), c3(&tnet), &out[i * oc..(i + 1) * oc])
-            })
-            .collect())
+        crate::guarded("Frustum PointNet output", &self.device, || predictions(&self.config, f, frustums.len()))
     }
+}
+
+/// The boxes of a forward's `batch` frustums: its centres and outputs read back and [`decode`]d.
+pub fn predictions(cfg: &FrustumPointNetConfig, f: Forward, batch: usize) -> Result<Vec<Prediction>, Error> {
+    let read = |t: burn::tensor::Tensor<2>| {
+        let what = |e: &dyn std::fmt::Debug| Error::Backend(format!("reading the localizer's output: {e:?}"));
+        t.try_into_data().map_err(|e| what(&e))?.try_to_vec::<f32>().map_err(|e| what(&e))
+    };
+    let (seg, tnet, out) = (read(f.seg_center)?, read(f.tnet_center)?, read(f.outputs)?);
+    let oc = cfg.output_channels();
+    Ok((0..batch)
+        .map(|i| {
+            let c3 = |v: &[f32]| [v[3 * i], v[3 * i + 1], v[3 * i + 2]];
+            decode(cfg, c3(&seg), c3(&tnet), &out[i * oc..(i + 1) * oc])
+        })
+        .collect())
 }
 
 impl Localizer for FrustumPointNet {
