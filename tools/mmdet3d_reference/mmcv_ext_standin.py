@@ -22,8 +22,12 @@ mmcv 2.1.0's CPU kernels in mmcv/ops/csrc/pytorch/cpu/):
   threshold (the CPU kernel's comparison). IoU is the exact overlap of the two
   rotated rectangles (x_ctr, y_ctr, w, h, angle), computed with shapely in
   float64 (mmcv computes it in float32).
-* nms: torchvision.ops.nms (offset 0 only), roi_align_forward: torchvision's
-  roi_align (average pooling only). Neither is on the PointPillars path.
+* nms: torchvision.ops.nms (offset 0 only; the same rule as mmcv's nms_cpu:
+  descending scores, suppress at IoU > threshold), roi_align_forward:
+  torchvision's roi_align (average pooling only; mmcv's RoIAlign is the same
+  Detectron2 algorithm, aligned and adaptive sampling alike). Neither is on
+  the PointPillars path; Faster R-CNN uses both.
+* softnms: mmcv's softnms_cpu step for step (see the function).
 
 PointNet++ ops (the Frustum PointNet localizer), after mmcv 2.1.0's CUDA
 kernels in mmcv/ops/csrc/common/cuda/*_cuda_kernel.cuh (mmcv has no CPU
@@ -191,6 +195,62 @@ def nms(boxes, scores, iou_threshold=0.5, offset=0):
     if offset != 0:
         raise NotImplementedError('stand-in nms: offset != 0')
     return torchvision.ops.nms(boxes, scores, float(iou_threshold))
+
+
+def softnms(boxes, scores, dets, iou_threshold=0.3, sigma=0.5, min_score=1e-3,
+            method=1, offset=0):
+    """mmcv 2.1.0's softnms_cpu (csrc/pytorch/cpu/nms.cpp), step for step in float32.
+
+    For i = 0, 1, ...: the highest remaining score (the first on ties) is
+    swapped into slot i and written to `dets[i]`; every later box's score is
+    multiplied by its weight (linear: 1 - IoU when IoU >= iou_threshold;
+    gaussian: exp(-IoU^2 / sigma); hard: 0 when IoU >= iou_threshold); a box
+    whose score falls under min_score is replaced by the LAST box, which is
+    then examined in its slot, and the count shrinks. The weights of one step
+    depend only on the box and box i, so they are computed at once; only the
+    replacement order is walked box by box.
+    """
+    f32 = np.float32
+    b = boxes.detach().cpu().numpy().astype(f32)
+    x1, y1, x2, y2 = (b[:, k].copy() for k in range(4))
+    sc = scores.detach().cpu().numpy().astype(f32).copy()
+    off = f32(offset)
+    areas = (x2 - x1 + off) * (y2 - y1 + off)
+    inds = np.arange(len(sc), dtype=np.int64)
+    cols = [x1, y1, x2, y2, sc, areas, inds]
+    de = np.zeros((len(sc), 5), dtype=f32)
+    thr, sig, mins = f32(iou_threshold), f32(sigma), f32(min_score)
+    n = len(sc)
+    i = 0
+    while i < n:
+        mp = i + int(np.argmax(sc[i:n]))  # first maximum, as the strict `<` scan
+        de[i] = (x1[mp], y1[mp], x2[mp], y2[mp], sc[mp])
+        for c in cols:
+            c[i], c[mp] = c[mp], c[i]
+        s = slice(i + 1, n)
+        w = np.maximum(f32(0), np.minimum(x2[i], x2[s]) - np.maximum(x1[i], x1[s]) + off)
+        h = np.maximum(f32(0), np.minimum(y2[i], y2[s]) - np.maximum(y1[i], y1[s]) + off)
+        inter = w * h
+        ovr = inter / (areas[i] + areas[s] - inter)
+        if method == 0:
+            weight = np.where(ovr >= thr, f32(0), f32(1))
+        elif method == 1:
+            weight = np.where(ovr >= thr, f32(1) - ovr, f32(1))
+        else:
+            weight = np.exp(-(ovr * ovr) / sig)
+        sc[s] = sc[s] * weight.astype(f32)
+        pos = i + 1
+        while pos < n:
+            low = np.nonzero(sc[pos:n] < mins)[0]
+            if len(low) == 0:
+                break
+            pos += int(low[0])
+            for c in cols:
+                c[pos] = c[n - 1]
+            n -= 1
+        i += 1
+    dets[:n] = torch.from_numpy(de[:n])
+    return torch.from_numpy(inds[:n].copy())
 
 
 def roi_align_forward(input, rois, output, argmax_y, argmax_x,
@@ -395,6 +455,7 @@ _IMPLEMENTED = {
     'dynamic_voxelize_forward': dynamic_voxelize_forward,
     'nms_rotated': nms_rotated,
     'nms': nms,
+    'softnms': softnms,
     'roi_align_forward': roi_align_forward,
 }
 

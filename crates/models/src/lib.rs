@@ -3,9 +3,11 @@
 //! (`pointpillars::host`) with the same folded weights.
 //!
 //! - [`pointpillars`]: the LiDAR branch (mmdet3d PointPillars, KITTI 3 classes).
+//! - [`faster_rcnn`]: the RGB branch (mmdet Faster R-CNN ResNet-FPN, the release's R101).
 //! - [`frustum_pointnet`]: Detection Recovery's learned localizer (the release's Frustum PointNet).
 
 pub mod device;
+pub mod faster_rcnn;
 pub mod frustum_pointnet;
 pub mod pointpillars;
 

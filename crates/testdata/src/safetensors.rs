@@ -28,6 +28,13 @@ impl St {
             d => panic!("dtype {d}"),
         }
     }
+    /// Values as f64 (F64 exactly; F32 widened).
+    pub fn to_f64(&self) -> Vec<f64> {
+        match self.dtype.as_str() {
+            "F64" => self.bytes.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect(),
+            _ => self.to_f32().into_iter().map(f64::from).collect(),
+        }
+    }
     /// Values as i64 (integer dtypes only).
     pub fn to_i64(&self) -> Vec<i64> {
         match self.dtype.as_str() {

@@ -1,0 +1,284 @@
+//! The RGB branch: mmdet's Faster R-CNN ResNet-FPN (the release's R101, 4 anchors per location,
+//! 3 classes), run on the left and the right image.
+//!
+//! The network ([`network`]) runs on the model's device; the steps between and after its parts
+//! run on the host, in mmdet's f32 order of operations: the RPN's per-level top-k, decoding and
+//! NMS over levels ([`boxes`]), RoIAlign ([`roi_align`]), and the RoI head's class-specific
+//! decoding, rescaling to the original image and soft-NMS. Pre-processing is [`preprocess`].
+
+pub mod boxes;
+pub mod config;
+pub mod network;
+pub mod preprocess;
+pub mod roi_align;
+
+pub use config::FasterRcnnConfig;
+pub use preprocess::ImageU8;
+
+use crate::pointpillars::to_vec;
+use crate::Error;
+use boxes::Box4;
+use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
+use burn::tensor::{Device, Tensor, TensorData};
+use config::{RCNN_STDS, ROI_SIZE, RPN_STDS};
+use network::FasterRcnnNet;
+use preprocess::NetInput;
+use std::path::Path;
+
+/// One detection in the original image's pixels, with mmdet's label (index into the model's
+/// classes; the release's order is Car, Pedestrian, Cyclist).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Detection {
+    pub bbox: Box4,
+    pub score: f32,
+    pub label: usize,
+}
+
+/// A host copy of a channels-first map [C, H, W].
+#[derive(Debug, Clone)]
+pub struct HostMap {
+    pub data: Vec<f32>,
+    pub shape: [usize; 3],
+}
+
+/// Everything between the input and the detections (the parity test compares each).
+#[derive(Debug, Clone, Default)]
+pub struct Intermediates {
+    pub backbone: Vec<HostMap>,
+    pub neck: Vec<HostMap>,
+    /// Per level: objectness logits [A, H, W] and deltas [4A, H, W].
+    pub rpn: Vec<(HostMap, HostMap)>,
+    pub proposals: Vec<Box4>,
+    pub proposal_scores: Vec<f32>,
+    /// [N, C, 7, 7] flattened.
+    pub roi_feats: Vec<f32>,
+    /// [N, classes + 1] and [N, 4 classes].
+    pub cls_score: Vec<f32>,
+    pub bbox_pred: Vec<f32>,
+}
+
+/// A Faster R-CNN detector on one device.
+#[derive(Debug)]
+pub struct FasterRcnn {
+    pub config: FasterRcnnConfig,
+    net: FasterRcnnNet,
+    device: Device,
+}
+
+fn host_map(t: Tensor<4>) -> Result<HostMap, Error> {
+    let [_, c, h, w] = t.dims();
+    Ok(HostMap { data: to_vec(t)?, shape: [c, h, w] })
+}
+
+/// Burn paths back to mmdet's names for messages.
+fn torch_name(path: &str) -> String {
+    crate::pointpillars::weights::torch_name(path)
+}
+
+impl FasterRcnn {
+    /// A network with random weights (benchmarks, shape tests).
+    pub fn new_random(config: FasterRcnnConfig, device: &Device) -> Result<Self, Error> {
+        let net = FasterRcnnNet::init(&config, device).map_err(Error::Config)?;
+        Ok(FasterRcnn { config, net, device: device.clone() })
+    }
+
+    /// Load weights from a safetensors file with mmdet's state_dict names (as `weights_convert`
+    /// writes them). Every parameter must be there with its shape, and every tensor of the file
+    /// must be used (BatchNorm's `num_batches_tracked` aside), else an error names them.
+    pub fn load(config: FasterRcnnConfig, weights: &Path, device: &Device) -> Result<Self, Error> {
+        if !weights.is_file() {
+            return Err(Error::Weights(format!("{}: no such file", weights.display())));
+        }
+        let bytes = std::fs::read(weights).map_err(|e| Error::io(weights, e))?;
+        Self::load_bytes(config, bytes, &weights.display().to_string(), device)
+    }
+
+    /// [`FasterRcnn::load`] from bytes in memory; `what` names them in errors.
+    pub fn load_bytes(config: FasterRcnnConfig, bytes: Vec<u8>, what: &str, device: &Device) -> Result<Self, Error> {
+        crate::guarded("Faster R-CNN: loading weights", device, || {
+            let mut net = FasterRcnnNet::init(&config, device).map_err(Error::Config)?;
+            let mut store = SafetensorsStore::from_bytes(Some(bytes))
+                .with_from_adapter(PyTorchToBurnAdapter)
+                .skip_enum_variants(true)
+                .allow_partial(true)
+                .validate(false);
+            let result = net.load_from(&mut store).map_err(|e| Error::Weights(format!("{what}: {e}")))?;
+            crate::pointpillars::weights::check_named(&result, what, torch_name)?;
+            Ok(FasterRcnn { config, net, device: device.clone() })
+        })
+    }
+
+    pub fn net(&self) -> &FasterRcnnNet {
+        &self.net
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Detections on an image (RGB, 8 bits), in its own pixels.
+    pub fn detect(&self, img: &ImageU8) -> Result<Vec<Detection>, Error> {
+        if img.channels != 3 || img.width == 0 || img.height == 0 {
+            return Err(Error::Config(format!(
+                "Faster R-CNN needs a non-empty 3-channel image, got {}x{}x{}",
+                img.width, img.height, img.channels
+            )));
+        }
+        let (_, input) = preprocess::prepare(img, self.config.resize_scale);
+        Ok(self.run(&input, false)?.0)
+    }
+
+    /// The network and both stages on a prepared input; with `keep`, every intermediate too.
+    pub fn run(&self, input: &NetInput, keep: bool) -> Result<(Vec<Detection>, Option<Intermediates>), Error> {
+        crate::guarded("Faster R-CNN", &self.device, || self.run_inner(input, keep))
+    }
+
+    fn run_inner(&self, input: &NetInput, keep: bool) -> Result<(Vec<Detection>, Option<Intermediates>), Error> {
+        let (backbone, neck, rpn) = self.stage_one(input, keep)?;
+        let (proposals, proposal_scores) = self.proposals(&rpn, input.img_hw);
+        let (roi_feats, cls_score, bbox_pred) = self.roi_stage(&neck, &proposals)?;
+        let dets = self.detections(&proposals, &cls_score, &bbox_pred, input);
+        let inter = keep.then(|| Intermediates {
+            backbone,
+            neck,
+            rpn,
+            proposals,
+            proposal_scores,
+            roi_feats,
+            cls_score,
+            bbox_pred,
+        });
+        Ok((dets, inter))
+    }
+
+    /// The backbone (its C2..C5 on the host only with `keep_backbone`), the FPN's P2..P6 and the
+    /// RPN's raw outputs, on the host.
+    #[allow(clippy::type_complexity)]
+    pub fn stage_one(
+        &self,
+        input: &NetInput,
+        keep_backbone: bool,
+    ) -> Result<(Vec<HostMap>, Vec<HostMap>, Vec<(HostMap, HostMap)>), Error> {
+        let (ph, pw) = input.padded_hw;
+        if input.data.len() != 3 * ph * pw {
+            return Err(Error::Config(format!("input of {} values for 3x{ph}x{pw}", input.data.len())));
+        }
+        let x = Tensor::<4>::from_data(TensorData::new(input.data.clone(), [1, 3, ph, pw]), &self.device);
+        let (cs, ps) = self.net.features(x);
+        let mut backbone = Vec::new();
+        if keep_backbone {
+            for c in cs {
+                backbone.push(host_map(c)?);
+            }
+        }
+        let heads = self.net.rpn_head.forward(&ps);
+        let mut rpn = Vec::with_capacity(heads.len());
+        for (c, r) in heads {
+            rpn.push((host_map(c)?, host_map(r)?));
+        }
+        let mut neck = Vec::with_capacity(ps.len());
+        for p in ps {
+            neck.push(host_map(p)?);
+        }
+        Ok((backbone, neck, rpn))
+    }
+
+    /// The RoI head on `proposals`: RoIAlign from the four finest FPN levels ([N, C, 7, 7]),
+    /// then the two FC layers and the class and box layers ([N, classes + 1], [N, 4 classes]).
+    pub fn roi_stage(&self, neck: &[HostMap], proposals: &[Box4]) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>), Error> {
+        if neck.len() < 4 {
+            return Err(Error::Config(format!("RoIAlign needs 4 FPN levels, got {}", neck.len())));
+        }
+        let maps: Vec<roi_align::FeatureMap> = neck[..4]
+            .iter()
+            .zip(&self.config.anchor_strides)
+            .map(|(m, &s)| roi_align::FeatureMap {
+                data: &m.data,
+                channels: m.shape[0],
+                height: m.shape[1],
+                width: m.shape[2],
+                spatial_scale: 1.0 / s as f32,
+            })
+            .collect();
+        let roi_feats = roi_align::extract(&maps, proposals);
+        let n = proposals.len();
+        if n == 0 {
+            return Ok((roi_feats, Vec::new(), Vec::new()));
+        }
+        let c = self.config.fpn_channels;
+        let t = Tensor::<4>::from_data(TensorData::new(roi_feats.clone(), [n, c, ROI_SIZE, ROI_SIZE]), &self.device);
+        let (cls, reg) = self.net.roi_head.bbox_head.forward(t);
+        Ok((roi_feats, to_vec(cls)?, to_vec(reg)?))
+    }
+
+    /// mmdet's `RPNHead.predict_by_feat` for one image: per level the `nms_pre` best sigmoid
+    /// scores, decoded from their anchors, empty boxes dropped, NMS over all levels (kept apart
+    /// by level), the best `max_per_img`.
+    pub fn proposals(&self, rpn: &[(HostMap, HostMap)], img_hw: (usize, usize)) -> (Vec<Box4>, Vec<f32>) {
+        let cfg = &self.config;
+        let a = cfg.num_anchors();
+        let max_hw = (img_hw.0 as f32, img_hw.1 as f32);
+        let (mut bxs, mut scs, mut lvl) = (Vec::new(), Vec::new(), Vec::new());
+        for (l, ((cls, reg), &stride)) in rpn.iter().zip(&cfg.anchor_strides).enumerate() {
+            let [_, h, w] = cls.shape;
+            let hw = h * w;
+            let base = boxes::base_anchors(stride, &cfg.anchor_ratios, &cfg.anchor_scales);
+            let anchors = boxes::grid_anchors(&base, stride, h, w);
+            // (y, x, a) order: index (y * w + x) * A + a
+            let scores: Vec<f32> =
+                (0..hw * a).map(|i| 1.0 / (1.0 + (-cls.data[(i % a) * hw + i / a]).exp())).collect();
+            let mut order: Vec<usize> = (0..scores.len()).collect();
+            order.sort_by(|&p, &q| scores[q].total_cmp(&scores[p]).then(p.cmp(&q)));
+            order.truncate(cfg.rpn.nms_pre);
+            for i in order {
+                let (loc, k) = (i / a, i % a);
+                let d: [f32; 4] = std::array::from_fn(|j| reg.data[(k * 4 + j) * hw + loc]);
+                bxs.push(boxes::decode(anchors[i], d, RPN_STDS, max_hw));
+                scs.push(scores[i]);
+                lvl.push(l);
+            }
+        }
+        if cfg.rpn.min_bbox_size >= 0.0 {
+            let m = cfg.rpn.min_bbox_size;
+            let keep: Vec<usize> = (0..bxs.len()).filter(|&i| bxs[i][2] - bxs[i][0] > m && bxs[i][3] - bxs[i][1] > m).collect();
+            bxs = keep.iter().map(|&i| bxs[i]).collect();
+            scs = keep.iter().map(|&i| scs[i]).collect();
+            lvl = keep.iter().map(|&i| lvl[i]).collect();
+        }
+        let kept = boxes::batched_nms(&bxs, &scs, &lvl, &cfg.rpn.nms);
+        kept.into_iter().take(cfg.rpn.max_per_img).map(|(i, s)| (bxs[i], s)).unzip()
+    }
+
+    /// mmdet's `BBoxHead.predict_by_feat` + `multiclass_nms`: softmax scores, class-specific
+    /// decoding clipped to the resized image, rescaled to the original, scores above
+    /// `score_thr`, the suppression over all classes (kept apart by class), `max_per_img`.
+    pub fn detections(&self, proposals: &[Box4], cls_score: &[f32], bbox_pred: &[f32], input: &NetInput) -> Vec<Detection> {
+        let cfg = &self.config;
+        let k = cfg.num_classes;
+        let max_hw = (input.img_hw.0 as f32, input.img_hw.1 as f32);
+        let inv = [(1.0 / input.scale_factor.0) as f32, (1.0 / input.scale_factor.1) as f32];
+        let (mut bxs, mut scs, mut labels) = (Vec::new(), Vec::new(), Vec::new());
+        for (i, roi) in proposals.iter().enumerate() {
+            let logits = &cls_score[i * (k + 1)..(i + 1) * (k + 1)];
+            let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let e: Vec<f32> = logits.iter().map(|&v| (v - max).exp()).collect();
+            let sum: f32 = e.iter().sum();
+            for j in 0..k {
+                let score = e[j] / sum;
+                if score <= cfg.rcnn.score_thr {
+                    continue;
+                }
+                let d: [f32; 4] = std::array::from_fn(|q| bbox_pred[i * 4 * k + j * 4 + q]);
+                let b = boxes::decode(*roi, d, RCNN_STDS, max_hw);
+                bxs.push([b[0] * inv[0], b[1] * inv[1], b[2] * inv[0], b[3] * inv[1]]);
+                scs.push(score);
+                labels.push(j);
+            }
+        }
+        let kept = boxes::batched_nms(&bxs, &scs, &labels, &cfg.rcnn.nms);
+        kept.into_iter()
+            .take(cfg.rcnn.max_per_img)
+            .map(|(i, s)| Detection { bbox: bxs[i], score: s, label: labels[i] })
+            .collect()
+    }
+}

@@ -1,0 +1,235 @@
+//! Parity with the real mmdet 3.3 Faster R-CNN (the release's config: 4 anchors, 3 classes,
+//! soft-NMS) on identical random weights, BN statistics calibrated on a crop of real KITTI
+//! image_2 000107 (tests/fixtures/faster_rcnn, written by
+//! tools/mmdet_reference/make_faster_rcnn_fixtures.py). The model is ResNet-101's depth at a
+//! reduced width; its checkpoint goes through weights_convert as a user's would. On Burn's CPU
+//! backend and on wgpu.
+
+mod common;
+
+use burn::tensor::Device;
+use common::{read_safetensors, rel_err, St};
+use models::faster_rcnn::preprocess::{self, ImageU8, NetInput};
+use models::faster_rcnn::{Detection, FasterRcnn, FasterRcnnConfig};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+/// Feature maps: within 1e-4 of the reference, relative to the map's largest value.
+const TOL: f64 = 1e-4;
+
+fn dir() -> PathBuf {
+    testdata::repo().join("tests/fixtures/faster_rcnn")
+}
+
+struct Fixture {
+    io: BTreeMap<String, St>,
+    config: FasterRcnnConfig,
+    weights: Vec<u8>,
+}
+
+fn fixture() -> Fixture {
+    let model = weights_convert::Model::FasterRcnnR101FpnKitti3Class;
+    let contract = model.contract_from_file(dir().join("tiny_keys.tsv")).expect("key list");
+    let (weights, _) = weights_convert::convert_to_bytes(&dir().join("tiny.pth"), &contract).expect("convert the fixture");
+    Fixture {
+        io: read_safetensors(&dir().join("tiny_io.safetensors")),
+        config: FasterRcnnConfig::from_json_file(&dir().join("tiny_config.json")).expect("config"),
+        weights,
+    }
+}
+
+fn read_png(path: &std::path::Path) -> ImageU8 {
+    let img = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_rgb8();
+    ImageU8 { width: img.width() as usize, height: img.height() as usize, channels: 3, data: img.into_raw() }
+}
+
+/// A [H, W, 3] BGR uint8 tensor (cv2's order) as an RGB image.
+fn bgr_to_rgb(t: &St) -> ImageU8 {
+    let (h, w) = (t.shape[0], t.shape[1]);
+    assert_eq!(t.dtype, "U8");
+    let mut data = t.bytes.clone();
+    for px in data.chunks_exact_mut(3) {
+        px.swap(0, 2);
+    }
+    ImageU8 { width: w, height: h, channels: 3, data }
+}
+
+fn iou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
+    let w = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
+    let h = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+    let i = w * h;
+    i / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - i)
+}
+
+fn boxes(v: &[f32]) -> Vec<[f32; 4]> {
+    v.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect()
+}
+
+/// The model's input from the reference's own resized image (so the network is compared on
+/// the same pixels; the resize has its own test).
+fn reference_input(f: &Fixture) -> NetInput {
+    let sf = f.io["scale_factor"].to_f64();
+    preprocess::normalise_and_pad(&bgr_to_rgb(&f.io["resized"]), (sf[0], sf[1]))
+}
+
+fn check_map(name: &str, got: &[f32], want: &St, dev: &str) {
+    let (rel, abs) = rel_err(got, &want.to_f32());
+    eprintln!("{dev}: {name} rel {rel:.2e} (abs {abs:.2e})");
+    assert!(rel < TOL, "{dev}: {name} differs from mmdet by {rel:.2e} relative");
+}
+
+/// Every reference detection above the cut (its score more than 1e-4 over the last kept one,
+/// so no near-tie can swap it out) is one of ours: the same label, IoU > 0.99, score within
+/// 1e-4; and ours are as many.
+fn check_detections(got: &[Detection], f: &Fixture, what: &str) {
+    let rb = boxes(&f.io["det_bboxes"].to_f32());
+    let rs = f.io["det_scores"].to_f32();
+    let rl = f.io["det_labels"].to_i64();
+    assert_eq!(got.len(), rb.len(), "{what}: number of detections");
+    let cut = rs.iter().copied().fold(f32::INFINITY, f32::min) + 1e-4;
+    let mut used = vec![false; got.len()];
+    let mut worst = (1.0f32, 0.0f32);
+    let mut checked = 0;
+    for i in 0..rb.len() {
+        if rs[i] <= cut {
+            continue;
+        }
+        let hit = (0..got.len())
+            .filter(|&j| !used[j] && got[j].label as i64 == rl[i] && (got[j].score - rs[i]).abs() < 1e-4)
+            .max_by(|&a, &b| iou(&got[a].bbox, &rb[i]).total_cmp(&iou(&got[b].bbox, &rb[i])));
+        let j = hit.unwrap_or_else(|| panic!("{what}: reference detection {i} {:?} {} label {} has no match", rb[i], rs[i], rl[i]));
+        let o = iou(&got[j].bbox, &rb[i]);
+        assert!(o > 0.99, "{what}: detection {i}: IoU {o} with ours");
+        used[j] = true;
+        worst = (worst.0.min(o), worst.1.max((got[j].score - rs[i]).abs()));
+        checked += 1;
+    }
+    eprintln!("{what}: {checked} of {} detections matched, worst IoU {}, worst score diff {:.1e}", rb.len(), worst.0, worst.1);
+    assert!(checked * 10 >= rb.len() * 9, "{what}: only {checked} detections above the cut");
+}
+
+fn run(f: &Fixture, dev: &Device, name: &str) {
+    let m = FasterRcnn::load_bytes(f.config.clone(), f.weights.clone(), "tiny.safetensors", dev).expect("load");
+    let input = reference_input(f);
+    // the normalised, padded input
+    let (ph, pw) = input.padded_hw;
+    assert_eq!([3, ph, pw], [3, 256, 480]);
+
+    let (backbone, neck, rpn) = m.stage_one(&input, true).expect("stage one");
+    for (i, c) in backbone.iter().enumerate() {
+        check_map(&format!("backbone.{i}"), &c.data, &f.io[&format!("backbone.{i}")], name);
+    }
+    for (i, p) in neck.iter().enumerate() {
+        check_map(&format!("neck.{i}"), &p.data, &f.io[&format!("neck.{i}")], name);
+    }
+    for (i, (c, r)) in rpn.iter().enumerate() {
+        check_map(&format!("rpn_cls.{i}"), &c.data, &f.io[&format!("rpn_cls.{i}")], name);
+        check_map(&format!("rpn_reg.{i}"), &r.data, &f.io[&format!("rpn_reg.{i}")], name);
+    }
+
+    // proposals: the top 100 the same, rank for rank
+    let (props, scores) = m.proposals(&rpn, input.img_hw);
+    let rp = boxes(&f.io["proposals"].to_f32());
+    let rs = f.io["proposal_scores"].to_f32();
+    assert_eq!(props.len(), rp.len(), "{name}: number of proposals");
+    let mut worst = 1.0f32;
+    for i in 0..100 {
+        let o = iou(&props[i], &rp[i]);
+        worst = worst.min(o);
+        assert!(o > 0.99, "{name}: proposal {i}: {:?} vs mmdet's {:?} (IoU {o})", props[i], rp[i]);
+        assert!((scores[i] - rs[i]).abs() < 1e-4, "{name}: proposal {i} score {} vs {}", scores[i], rs[i]);
+    }
+    let same = props.iter().zip(&rp).filter(|(a, b)| iou(a, b) > 0.99).count();
+    eprintln!("{name}: top-100 proposals worst IoU {worst}; {same} of {} the same rank for rank", rp.len());
+
+    // the RoI head on mmdet's own proposals: RoIAlign, the FC layers, the final detections
+    let (feats, cls, reg) = m.roi_stage(&neck, &rp).expect("roi stage");
+    let first = f.io["roi_feats_first64"].to_f32();
+    check_map("roi_feats (first 64)", &feats[..first.len()], &f.io["roi_feats_first64"], name);
+    check_map("cls_score", &cls, &f.io["cls_score"], name);
+    check_map("bbox_pred", &reg, &f.io["bbox_pred"], name);
+    let dets = m.detections(&rp, &f.io["cls_score"].to_f32(), &f.io["bbox_pred"].to_f32(), &input);
+    check_detections(&dets, f, &format!("{name}: post-processing of mmdet's head outputs"));
+    let dets = m.detections(&rp, &cls, &reg, &input);
+    check_detections(&dets, f, &format!("{name}: RoI head on mmdet's proposals"));
+
+    // the whole chain on our own proposals
+    let (dets, _) = m.run(&input, false).expect("run");
+    check_detections(&dets, f, &format!("{name}: end to end"));
+}
+
+#[test]
+fn tiny_parity_cpu() {
+    run(&fixture(), &Device::flex(), "flex");
+}
+
+#[test]
+fn tiny_parity_wgpu() {
+    let f = fixture();
+    let Some(dev) = common::wgpu_device() else { return };
+    run(&f, &dev, "wgpu");
+}
+
+/// Our resize against mmcv's (cv2 bilinear) on the crop the fixture model saw, and at the
+/// release's scale on the real 1242x375 image_2 and image_3 of 000107.
+#[test]
+fn resize_matches_mmcv() {
+    let f = fixture();
+    let crop = read_png(&dir().join("tiny_crop.png"));
+    let (resized, input) = preprocess::prepare(&crop, f.config.resize_scale);
+    let want = bgr_to_rgb(&f.io["resized"]);
+    assert_eq!((resized.width, resized.height), (want.width, want.height));
+    let sf = f.io["scale_factor"].to_f64();
+    assert_eq!(input.scale_factor, (sf[0], sf[1]));
+    let diff = |a: &[u8], b: &[u8]| -> (usize, u8) {
+        let n = a.iter().zip(b).filter(|(x, y)| x != y).count();
+        (n, a.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(0))
+    };
+    let (n, max) = diff(&resized.data, &want.data);
+    eprintln!("crop {}x{}: {n} of {} values differ, by at most {max}", want.width, want.height, want.data.len());
+    assert!(max <= 1, "crop: resize off by {max} grey levels");
+
+    let rows = read_safetensors(&dir().join("resize_release.safetensors"));
+    for view in ["image_2", "image_3"] {
+        let img = read_png(&testdata::sample_root().join(format!("training/{view}/000107.png")));
+        let (resized, input) = preprocess::prepare(&img, FasterRcnnConfig::release().resize_scale);
+        let shape = rows[&format!("{view}.shape")].to_i64();
+        assert_eq!([resized.height as i64, resized.width as i64, 3], [shape[0], shape[1], shape[2]]);
+        let sf = rows[&format!("{view}.scale_factor")].to_f64();
+        assert_eq!(input.scale_factor, (sf[0], sf[1]));
+        let want = bgr_to_rgb(&rows[&format!("{view}.rows_every_4")]);
+        let ours: Vec<u8> = resized
+            .data
+            .chunks_exact(resized.width * 3)
+            .step_by(4)
+            .flatten()
+            .copied()
+            .collect();
+        let (n, max) = diff(&ours, &want.data);
+        eprintln!("{view} {}x{}: {n} of {} values differ, by at most {max}", resized.width, resized.height, ours.len());
+        assert!(max <= 1, "{view}: resize off by {max} grey levels");
+    }
+}
+
+/// A checkpoint with a tensor missing or of the wrong shape is an error that names the key.
+#[test]
+fn bad_weights_are_named() {
+    let f = fixture();
+    let mut tensors = read_safetensors_bytes(&f.weights);
+    tensors.remove("rpn_head.rpn_cls.weight");
+    let err = FasterRcnn::load_bytes(f.config.clone(), common::safetensors_bytes(&tensors), "cut.safetensors", &Device::flex())
+        .expect_err("a missing tensor must fail");
+    assert!(err.to_string().contains("rpn_head.rpn_cls.weight") && err.to_string().contains("cut.safetensors"), "{err}");
+    // the stock 3-anchor config on the release's 4-anchor weights
+    let mut stock = f.config.clone();
+    stock.anchor_ratios = vec![0.5, 1.0, 2.0];
+    let err = FasterRcnn::load_bytes(stock, f.weights.clone(), "tiny.safetensors", &Device::flex()).expect_err("3 anchors on 4");
+    assert!(err.to_string().contains("rpn_head.rpn_cls.weight"), "{err}");
+}
+
+fn read_safetensors_bytes(bytes: &[u8]) -> BTreeMap<String, St> {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("w.safetensors");
+    std::fs::write(&p, bytes).unwrap();
+    read_safetensors(&p)
+}
