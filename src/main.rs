@@ -10,6 +10,7 @@ mod fuse_fit_cmd;
 mod info_cmd;
 mod lidar_cmd;
 mod panics;
+mod rgb_cmd;
 mod train_cmd;
 mod viz;
 
@@ -30,6 +31,8 @@ enum Command {
     Viz(viz::Args),
     /// The LiDAR branch alone: PointPillars (mmdet3d weights) over a KITTI root.
     Lidar(lidar_cmd::Args),
+    /// The RGB branch alone: Faster R-CNN (mmdet weights) on image_2 / image_3 of a KITTI root.
+    Rgb(rgb_cmd::Args),
     /// KITTI evaluation, identical to the official devkit (R11 and R40).
     Eval(eval_cmd::Args),
     /// Fuse any LiDAR detector's 3D boxes with any RGB detector's 2D boxes.
@@ -54,6 +57,7 @@ fn main() {
         Command::Info(a) => info_cmd::run(a),
         Command::Viz(a) => viz::run(a),
         Command::Lidar(a) => lidar_cmd::run(a),
+        Command::Rgb(a) => rgb_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Fuse(a) => fuse_cmd::run(a),
         Command::FuseFit(a) => fuse_fit_cmd::run(a),

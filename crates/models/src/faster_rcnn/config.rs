@@ -79,6 +79,9 @@ pub struct FasterRcnnConfig {
     pub fc_channels: usize,
     /// Object classes (background is one more, LAST, as mmdet's).
     pub num_classes: usize,
+    /// The KITTI name of each of the model's labels, in its order (the release's: Car,
+    /// Pedestrian, Cyclist, its `img_label_mapping` [2, 0, 1] to hlcf's class indices).
+    pub classes: Vec<String>,
     /// Anchor aspect ratios h/w; anchors per location = ratios x scales.
     pub anchor_ratios: Vec<f32>,
     /// Anchor scales (in units of the level's stride).
@@ -124,6 +127,7 @@ impl FasterRcnnConfig {
             fpn_channels: 256,
             fc_channels: 1024,
             num_classes: 3,
+            classes: vec!["Car".into(), "Pedestrian".into(), "Cyclist".into()],
             anchor_ratios: vec![0.5, 1.0, 2.0, 3.0],
             anchor_scales: vec![4.0],
             anchor_strides: vec![4, 8, 16, 32, 64],
@@ -187,6 +191,9 @@ impl FasterRcnnConfig {
             if v == 0 {
                 return Err(format!("{k} must be positive"));
             }
+        }
+        if self.classes.len() != self.num_classes {
+            return Err(format!("classes names {} labels, num_classes is {}", self.classes.len(), self.num_classes));
         }
         if self.num_anchors() == 0 {
             return Err("no anchors: anchor_ratios and anchor_scales must not be empty".into());
