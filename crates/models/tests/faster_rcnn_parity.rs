@@ -11,6 +11,7 @@ use burn::tensor::Device;
 use common::{read_safetensors, rel_err, St};
 use models::faster_rcnn::preprocess::{self, ImageU8, NetInput};
 use models::faster_rcnn::{Detection, FasterRcnn, FasterRcnnConfig};
+use models::Engine;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -108,8 +109,11 @@ fn check_detections(got: &[Detection], f: &Fixture, what: &str) {
     assert!(checked * 10 >= rb.len() * 9, "{what}: only {checked} detections above the cut");
 }
 
-fn run(f: &Fixture, dev: &Device, name: &str) {
-    let m = FasterRcnn::load_bytes(f.config.clone(), f.weights.clone(), "tiny.safetensors", dev).expect("load");
+fn run(f: &Fixture, dev: &Device, engine: Engine, name: &str) {
+    let m = FasterRcnn::load_bytes(f.config.clone(), f.weights.clone(), "tiny.safetensors", dev)
+        .and_then(|m| m.with_engine(engine))
+        .expect("load");
+    assert_eq!(m.engine(), engine);
     let input = reference_input(f);
     // the normalised, padded input
     let (ph, pw) = input.padded_hw;
@@ -158,16 +162,23 @@ fn run(f: &Fixture, dev: &Device, name: &str) {
     check_detections(&dets, f, &format!("{name}: end to end"));
 }
 
+/// The shared CPU engine (BatchNorm folded): the CPU's default.
 #[test]
-fn tiny_parity_cpu() {
-    run(&fixture(), &Device::flex(), "flex");
+fn tiny_parity_cpu_engine() {
+    run(&fixture(), &Device::flex(), Engine::Host, "cpu engine");
+}
+
+/// Burn's own modules on its CPU backend.
+#[test]
+fn tiny_parity_flex() {
+    run(&fixture(), &Device::flex(), Engine::Burn, "flex");
 }
 
 #[test]
 fn tiny_parity_wgpu() {
     let f = fixture();
     let Some(dev) = common::wgpu_device() else { return };
-    run(&f, &dev, "wgpu");
+    run(&f, &dev, Engine::Burn, "wgpu");
 }
 
 /// Our resize against mmcv's (cv2 bilinear) on the crop the fixture model saw, and at the

@@ -5,9 +5,14 @@
 //! run on the host, in mmdet's f32 order of operations: the RPN's per-level top-k, decoding and
 //! NMS over levels ([`boxes`]), RoIAlign ([`roi_align`]), and the RoI head's class-specific
 //! decoding, rescaling to the original image and soft-NMS. Pre-processing is [`preprocess`].
+//!
+//! On the CPU device the network runs on the shared CPU engine ([`host`], BatchNorm folded);
+//! Burn's own modules on flex stay available (`with_engine(Engine::Burn)`) and are what runs on
+//! wgpu.
 
 pub mod boxes;
 pub mod config;
+pub mod host;
 pub mod network;
 pub mod preprocess;
 pub mod roi_align;
@@ -15,7 +20,7 @@ pub mod roi_align;
 pub use config::FasterRcnnConfig;
 pub use preprocess::ImageU8;
 
-use crate::pointpillars::to_vec;
+use crate::pointpillars::{to_vec, Engine};
 use crate::Error;
 use boxes::Box4;
 use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
@@ -63,6 +68,8 @@ pub struct FasterRcnn {
     pub config: FasterRcnnConfig,
     net: FasterRcnnNet,
     device: Device,
+    /// The CPU engine's copy of the weights (the default on `Device::flex()`), else Burn runs.
+    host: Option<host::HostFasterRcnn>,
 }
 
 fn host_map(t: Tensor<4>) -> Result<HostMap, Error> {
@@ -79,7 +86,32 @@ impl FasterRcnn {
     /// A network with random weights (benchmarks, shape tests).
     pub fn new_random(config: FasterRcnnConfig, device: &Device) -> Result<Self, Error> {
         let net = FasterRcnnNet::init(&config, device).map_err(Error::Config)?;
-        Ok(FasterRcnn { config, net, device: device.clone() })
+        Self::from_net(config, net, device)
+    }
+
+    /// Every constructor ends here: the CPU engine on the CPU device, else Burn on the device.
+    fn from_net(config: FasterRcnnConfig, net: FasterRcnnNet, device: &Device) -> Result<Self, Error> {
+        let host = if *device == Device::flex() { Some(host::HostFasterRcnn::new(&net)?) } else { None };
+        Ok(FasterRcnn { config, net, device: device.clone(), host })
+    }
+
+    /// Run on `engine` instead (the CPU engine needs the CPU device).
+    pub fn with_engine(mut self, engine: Engine) -> Result<Self, Error> {
+        self.host = match engine {
+            Engine::Burn => None,
+            Engine::Host if self.device != Device::flex() => {
+                return Err(Error::Config("the CPU engine runs on the CPU device (Device::flex()) only".into()))
+            }
+            Engine::Host => match self.host.take() {
+                Some(h) => Some(h),
+                None => Some(host::HostFasterRcnn::new(&self.net)?),
+            },
+        };
+        Ok(self)
+    }
+
+    pub fn engine(&self) -> Engine {
+        if self.host.is_some() { Engine::Host } else { Engine::Burn }
     }
 
     /// Load weights from a safetensors file with mmdet's state_dict names (as `weights_convert`
@@ -104,7 +136,7 @@ impl FasterRcnn {
                 .validate(false);
             let result = net.load_from(&mut store).map_err(|e| Error::Weights(format!("{what}: {e}")))?;
             crate::pointpillars::weights::check_named(&result, what, torch_name)?;
-            Ok(FasterRcnn { config, net, device: device.clone() })
+            Self::from_net(config, net, device)
         })
     }
 
@@ -163,6 +195,9 @@ impl FasterRcnn {
         if input.data.len() != 3 * ph * pw {
             return Err(Error::Config(format!("input of {} values for 3x{ph}x{pw}", input.data.len())));
         }
+        if let Some(h) = &self.host {
+            return Ok(h.stage_one(&input.data, (ph, pw), keep_backbone));
+        }
         let x = Tensor::<4>::from_data(TensorData::new(input.data.clone(), [1, 3, ph, pw]), &self.device);
         let (cs, ps) = self.net.features(x);
         let mut backbone = Vec::new();
@@ -204,6 +239,10 @@ impl FasterRcnn {
         let n = proposals.len();
         if n == 0 {
             return Ok((roi_feats, Vec::new(), Vec::new()));
+        }
+        if let Some(h) = &self.host {
+            let (cls, reg) = h.roi_head(&roi_feats, n);
+            return Ok((roi_feats, cls, reg));
         }
         let c = self.config.fpn_channels;
         let t = Tensor::<4>::from_data(TensorData::new(roi_feats.clone(), [n, c, ROI_SIZE, ROI_SIZE]), &self.device);

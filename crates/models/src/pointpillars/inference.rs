@@ -75,7 +75,7 @@ fn fold<M>(module: M, weight: &Param<Tensor<4>>, bias: Option<&Param<Tensor<1>>>
     Ok(FoldedLayer { weight: w, shape, bias, module })
 }
 
-fn fold_conv(conv: &Conv2d, bn: &BatchNorm) -> Result<FoldedLayer<Conv2d>, Error> {
+pub(crate) fn fold_conv(conv: &Conv2d, bn: &BatchNorm) -> Result<FoldedLayer<Conv2d>, Error> {
     fold(conv.clone(), &conv.weight, conv.bias.as_ref(), 0, bn)
 }
 

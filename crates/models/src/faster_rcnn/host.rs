@@ -1,0 +1,171 @@
+//! Faster R-CNN on the CPU engine ([`crate::cpu_engine`]): the ResNet with BatchNorm folded
+//! into its convs (each bottleneck's last conv adds the identity and takes the ReLU in its
+//! epilogue), the FPN, the RPN's convs and the RoI head's FC layers, from the loaded modules.
+
+use super::network::{Bottleneck, FasterRcnnNet};
+use super::HostMap;
+use crate::cpu_engine::{add_upsampled, linear, max_pool_3x3_s2, subsample2, Epilogue, HostConv, Padded};
+use crate::pointpillars::inference::fold_conv;
+use crate::pointpillars::network::Layer;
+use crate::pointpillars::to_vec;
+use crate::Error;
+use burn::nn::conv::Conv2d;
+use burn::nn::{BatchNorm, Linear};
+
+fn folded(conv: &Conv2d, bn: &BatchNorm) -> Result<HostConv, Error> {
+    let f = fold_conv(conv, bn)?;
+    HostConv::from_weights(&f.weight, f.shape, &f.bias, conv.stride[0]).map_err(Error::Config)
+}
+
+fn plain(conv: &Conv2d) -> Result<HostConv, Error> {
+    let shape = conv.weight.dims();
+    let w = to_vec(conv.weight.val())?;
+    let b = match &conv.bias {
+        Some(b) => to_vec(b.val())?,
+        None => vec![0.0; shape[0]],
+    };
+    HostConv::from_weights(&w, shape, &b, conv.stride[0]).map_err(Error::Config)
+}
+
+fn host_linear(l: &Linear) -> Result<(Vec<f32>, Vec<f32>, usize), Error> {
+    let [k, n] = l.weight.dims();
+    let b = match &l.bias {
+        Some(b) => to_vec(b.val())?,
+        None => vec![0.0; n],
+    };
+    Ok((to_vec(l.weight.val())?, b, k))
+}
+
+#[derive(Debug)]
+struct HostBottleneck {
+    conv1: HostConv,
+    conv2: HostConv,
+    conv3: HostConv,
+    down: Option<HostConv>,
+}
+
+impl HostBottleneck {
+    fn new(b: &Bottleneck) -> Result<Self, Error> {
+        let down = match b.downsample.as_slice() {
+            [] => None,
+            [Layer::Conv(c), Layer::Norm(n)] => Some(folded(c, n)?),
+            _ => return Err(Error::Config("a bottleneck's downsample is not (conv, BatchNorm)".into())),
+        };
+        Ok(HostBottleneck { conv1: folded(&b.conv1, &b.bn1)?, conv2: folded(&b.conv2, &b.bn2)?, conv3: folded(&b.conv3, &b.bn3)?, down })
+    }
+
+    fn forward(&self, x: &Padded) -> Padded {
+        let run = |c: &HostConv, x: &Padded, epi: Epilogue| {
+            let (h, w) = c.out_size(x);
+            c.forward(x, Padded::zeros(h, w, c.cout), epi)
+        };
+        let a = run(&self.conv1, x, Epilogue::Relu);
+        let b = run(&self.conv2, &a, Epilogue::Relu);
+        drop(a);
+        match &self.down {
+            Some(d) => {
+                let id = run(d, x, Epilogue::Linear);
+                run(&self.conv3, &b, Epilogue::AddRelu(&id))
+            }
+            None => run(&self.conv3, &b, Epilogue::AddRelu(x)),
+        }
+    }
+}
+
+/// The network on the host engine (weights folded once, at load).
+#[derive(Debug)]
+pub struct HostFasterRcnn {
+    stem: HostConv,
+    stages: Vec<Vec<HostBottleneck>>,
+    lateral: Vec<HostConv>,
+    fpn: Vec<HostConv>,
+    rpn_conv: HostConv,
+    rpn_cls: HostConv,
+    rpn_reg: HostConv,
+    /// (weight [in, out], bias, in) of the shared FCs, then fc_cls and fc_reg.
+    fcs: Vec<(Vec<f32>, Vec<f32>, usize)>,
+    fc_cls: (Vec<f32>, Vec<f32>, usize),
+    fc_reg: (Vec<f32>, Vec<f32>, usize),
+}
+
+fn conv_on(c: &HostConv, x: &Padded, epi: Epilogue) -> Padded {
+    let (h, w) = c.out_size(x);
+    c.forward(x, Padded::zeros(h, w, c.cout), epi)
+}
+
+fn to_host_map(p: &Padded) -> HostMap {
+    HostMap { data: p.to_chw(), shape: [p.c, p.h, p.w] }
+}
+
+impl HostFasterRcnn {
+    pub fn new(net: &FasterRcnnNet) -> Result<Self, Error> {
+        let bb = &net.backbone;
+        let stages = [&bb.layer1, &bb.layer2, &bb.layer3, &bb.layer4]
+            .iter()
+            .map(|s| s.iter().map(HostBottleneck::new).collect::<Result<Vec<_>, _>>())
+            .collect::<Result<Vec<_>, _>>()?;
+        let head = &net.roi_head.bbox_head;
+        Ok(HostFasterRcnn {
+            stem: folded(&bb.conv1, &bb.bn1)?,
+            stages,
+            lateral: net.neck.lateral_convs.iter().map(|c| plain(&c.conv)).collect::<Result<_, _>>()?,
+            fpn: net.neck.fpn_convs.iter().map(|c| plain(&c.conv)).collect::<Result<_, _>>()?,
+            rpn_conv: plain(&net.rpn_head.rpn_conv)?,
+            rpn_cls: plain(&net.rpn_head.rpn_cls)?,
+            rpn_reg: plain(&net.rpn_head.rpn_reg)?,
+            fcs: head.shared_fcs.iter().map(host_linear).collect::<Result<_, _>>()?,
+            fc_cls: host_linear(&head.fc_cls)?,
+            fc_reg: host_linear(&head.fc_reg)?,
+        })
+    }
+
+    /// C2..C5 (kept only with `keep_backbone`), P2..P6 and the RPN's outputs, channels-first.
+    #[allow(clippy::type_complexity)]
+    pub fn stage_one(&self, input: &[f32], (ph, pw): (usize, usize), keep_backbone: bool) -> (Vec<HostMap>, Vec<HostMap>, Vec<(HostMap, HostMap)>) {
+        let x = Padded::from_chw(input, 3, ph, pw);
+        let stem = conv_on(&self.stem, &x, Epilogue::Relu);
+        drop(x);
+        let mut x = max_pool_3x3_s2(&stem);
+        drop(stem);
+        let mut cs: Vec<Padded> = Vec::with_capacity(4);
+        for stage in &self.stages {
+            for b in stage {
+                x = b.forward(&x);
+            }
+            cs.push(x.clone());
+        }
+        drop(x);
+        let mut lat: Vec<Padded> = self.lateral.iter().zip(&cs).map(|(l, c)| conv_on(l, c, Epilogue::Linear)).collect();
+        let backbone = if keep_backbone { cs.iter().map(to_host_map).collect() } else { Vec::new() };
+        drop(cs);
+        for i in (1..lat.len()).rev() {
+            let (lo, hi) = lat.split_at_mut(i);
+            add_upsampled(&mut lo[i - 1], &hi[0]);
+        }
+        let mut ps: Vec<Padded> = self.fpn.iter().zip(&lat).map(|(f, l)| conv_on(f, l, Epilogue::Linear)).collect();
+        drop(lat);
+        let p6 = subsample2(ps.last().expect("four FPN levels"));
+        ps.push(p6);
+        let rpn = ps
+            .iter()
+            .map(|p| {
+                let h = conv_on(&self.rpn_conv, p, Epilogue::Relu);
+                (to_host_map(&conv_on(&self.rpn_cls, &h, Epilogue::Linear)), to_host_map(&conv_on(&self.rpn_reg, &h, Epilogue::Linear)))
+            })
+            .collect();
+        (backbone, ps.iter().map(to_host_map).collect(), rpn)
+    }
+
+    /// The RoI head on pooled features [n, C * 7 * 7]: (logits, deltas).
+    pub fn roi_head(&self, feats: &[f32], n: usize) -> (Vec<f32>, Vec<f32>) {
+        let mut x = std::borrow::Cow::Borrowed(feats);
+        for (w, b, k) in &self.fcs {
+            x = std::borrow::Cow::Owned(linear(&x, n, *k, w, b, true));
+        }
+        let (w, b, k) = &self.fc_cls;
+        let cls = linear(&x, n, *k, w, b, false);
+        let (w, b, k) = &self.fc_reg;
+        let reg = linear(&x, n, *k, w, b, false);
+        (cls, reg)
+    }
+}
