@@ -190,12 +190,16 @@ def scale_conv_to(layer, x, target_std):
         layer.bias.copy_(-mean + 0.3 * target_std * torch.randn(mean.shape))
 
 
-def set_heads(model, feats, data_samples):
-    """Scores and deltas with a spread (mmdet's init: std 0.01, all scores equal)."""
+def set_heads(model, feats, data_samples, rpn_std=2.0):
+    """Scores and deltas with a spread (mmdet's init: std 0.01, all scores equal).
+
+    `rpn_std` is the objectness logits' spread: the full model has 35 times the tiny one's
+    anchors, and at 2.0 its best logits reach 17 (sigmoid 1.0 in f32), so the RPN's order
+    among them is a tie; it uses 1.0."""
     rpn = model.rpn_head
     with torch.no_grad():
         hidden = [torch.relu(rpn.rpn_conv(f)) for f in feats]
-    scale_conv_to(rpn.rpn_cls, hidden, 2.0)
+    scale_conv_to(rpn.rpn_cls, hidden, rpn_std)
     scale_conv_to(rpn.rpn_reg, hidden, 0.3)
     with torch.no_grad():
         props = rpn.predict(feats, data_samples, rescale=False)
@@ -360,16 +364,18 @@ def main():
             model = build(cfg, args.seed)
         img2 = read_bgr(kitti / 'image_2' / f'{args.frame}.png')
         img3 = read_bgr(kitti / 'image_3' / f'{args.frame}.png')
-        _, in2, ds2 = make_inputs(model, img2, RELEASE_SCALE)
-        _, in3, ds3 = make_inputs(model, img3, RELEASE_SCALE)
+        r2, in2, ds2 = make_inputs(model, img2, RELEASE_SCALE)
+        r3, in3, ds3 = make_inputs(model, img3, RELEASE_SCALE)
         if not args.time_only:
             calibrate_bn(model, in2)
             with torch.no_grad():
                 feats = model.neck(model.backbone(in2))
-            set_heads(model, feats, ds2)
+            set_heads(model, feats, ds2, rpn_std=1.0)
             save_model(model, cfg, RELEASE_SCALE, full, 'full', dict(seed=args.seed, frame=args.frame))
-            for name, inp, ds in (('image_2', in2, ds2), ('image_3', in3, ds3)):
+            for name, resized, inp, ds in (('image_2', r2, in2, ds2), ('image_3', r3, in3, ds3)):
                 t = run(model, inp, ds)
+                t['resized'] = torch.from_numpy(np.ascontiguousarray(resized))
+                t['scale_factor'] = torch.tensor(list(ds[0].metainfo['scale_factor']), dtype=torch.float64)
                 save_file(t, str(full / f'full_io_{name}.safetensors'))
                 print(f'full {name}: input {tuple(inp.shape)}, {len(t["det_scores"])} detections')
         net, post = time_model(model, in2, ds2, args.runs)

@@ -110,6 +110,10 @@ fn check_detections(got: &[Detection], f: &Fixture, what: &str) {
 }
 
 fn run(f: &Fixture, dev: &Device, engine: Engine, name: &str) {
+    run_on(f, dev, engine, name, Some([3, 256, 480]))
+}
+
+fn run_on(f: &Fixture, dev: &Device, engine: Engine, name: &str, padded: Option<[usize; 3]>) {
     let m = FasterRcnn::load_bytes(f.config.clone(), f.weights.clone(), "tiny.safetensors", dev)
         .and_then(|m| m.with_engine(engine))
         .expect("load");
@@ -117,7 +121,9 @@ fn run(f: &Fixture, dev: &Device, engine: Engine, name: &str) {
     let input = reference_input(f);
     // the normalised, padded input
     let (ph, pw) = input.padded_hw;
-    assert_eq!([3, ph, pw], [3, 256, 480]);
+    if let Some(p) = padded {
+        assert_eq!([3, ph, pw], p);
+    }
 
     let (backbone, neck, rpn) = m.stage_one(&input, true).expect("stage one");
     for (i, c) in backbone.iter().enumerate() {
@@ -131,17 +137,23 @@ fn run(f: &Fixture, dev: &Device, engine: Engine, name: &str) {
         check_map(&format!("rpn_reg.{i}"), &r.data, &f.io[&format!("rpn_reg.{i}")], name);
     }
 
-    // proposals: the top 100 the same, rank for rank
+    // proposals: each of mmdet's top 100 is one of ours (IoU > 0.99, score within 1e-4), found
+    // among our first 110 (scores that tie to float noise may swap ranks)
     let (props, scores) = m.proposals(&rpn, input.img_hw);
     let rp = boxes(&f.io["proposals"].to_f32());
     let rs = f.io["proposal_scores"].to_f32();
     assert_eq!(props.len(), rp.len(), "{name}: number of proposals");
+    let mut used = vec![false; props.len()];
     let mut worst = 1.0f32;
     for i in 0..100 {
-        let o = iou(&props[i], &rp[i]);
+        let j = (0..110.min(props.len()))
+            .filter(|&j| !used[j] && (scores[j] - rs[i]).abs() < 1e-4)
+            .max_by(|&a, &b| iou(&props[a], &rp[i]).total_cmp(&iou(&props[b], &rp[i])))
+            .unwrap_or_else(|| panic!("{name}: proposal {i} {:?} (score {}): none of ours has its score", rp[i], rs[i]));
+        let o = iou(&props[j], &rp[i]);
+        assert!(o > 0.99, "{name}: proposal {i}: {:?} vs mmdet's {:?} (IoU {o})", props[j], rp[i]);
+        used[j] = true;
         worst = worst.min(o);
-        assert!(o > 0.99, "{name}: proposal {i}: {:?} vs mmdet's {:?} (IoU {o})", props[i], rp[i]);
-        assert!((scores[i] - rs[i]).abs() < 1e-4, "{name}: proposal {i} score {} vs {}", scores[i], rs[i]);
     }
     let same = props.iter().zip(&rp).filter(|(a, b)| iou(a, b) > 0.99).count();
     eprintln!("{name}: top-100 proposals worst IoU {worst}; {same} of {} the same rank for rank", rp.len());
@@ -243,4 +255,27 @@ fn read_safetensors_bytes(bytes: &[u8]) -> BTreeMap<String, St> {
     let p = dir.path().join("w.safetensors");
     std::fs::write(&p, bytes).unwrap();
     read_safetensors(&p)
+}
+
+/// The release's full-size model (ResNet-101, 256-wide FPN, 1024-wide FCs; random weights,
+/// BN calibrated) on the real image_2 and image_3 of 000107, from
+/// `make_faster_rcnn_fixtures.py --full` in /work/frcnn_full (or $HLCF_FRCNN_FULL); its
+/// checkpoint goes through weights_convert's built-in release contract. Prints every comparison.
+#[test]
+#[ignore]
+fn full_size_parity() {
+    let dir = std::env::var_os("HLCF_FRCNN_FULL").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/work/frcnn_full"));
+    if !dir.is_dir() {
+        eprintln!("SKIPPED: {} is absent", dir.display());
+        return;
+    }
+    let model = weights_convert::Model::FasterRcnnR101FpnKitti3Class;
+    let (weights, _) = weights_convert::convert_to_bytes(&dir.join("full.pth"), &model.contract()).expect("convert the full model");
+    let config = FasterRcnnConfig::from_json_file(&dir.join("full_config.json")).expect("config");
+    assert_eq!(config.resize_scale, FasterRcnnConfig::release().resize_scale);
+    for view in ["image_2", "image_3"] {
+        let f = Fixture { io: read_safetensors(&dir.join(format!("full_io_{view}.safetensors"))), config: config.clone(), weights: weights.clone() };
+        run_on(&f, &Device::flex(), Engine::Host, &format!("{view} cpu engine"), Some([3, 416, 1344]));
+        run_on(&f, &Device::flex(), Engine::Burn, &format!("{view} flex"), Some([3, 416, 1344]));
+    }
 }
