@@ -6,7 +6,8 @@
 # RoIAlign, FCs) and its post-processing (RPN decode + NMS, RCNN decode + soft-NMS: Python
 # stand-ins for mmcv's compiled nms/softnms) are timed apart, and so are ours; the ratios are
 # printed for each, per round. Maintainer-only (needs the venv of ../mmdet3d_reference/README.md).
-#   HLCF_FRCNN_ROUNDS (default 3), HLCF_FRCNN_BENCH_RUNS (default 3), HLCF_FRCNN_FULL, HLCF_MM_PYTHON
+#   HLCF_FRCNN_ROUNDS (default 3), HLCF_FRCNN_BENCH_RUNS (default 3), HLCF_FRCNN_FULL, HLCF_MM_PYTHON,
+#   HLCF_FRCNN_OTHER_ENGINES (default flex,wgpu)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 FULL=${HLCF_FRCNN_FULL:-/work/frcnn_full}
@@ -29,7 +30,7 @@ for r in $(seq "$ROUNDS"); do
         --runs "$RUNS" --full-out "$FULL" 2>/dev/null | tail -1)" | tee -a "$log"
     hlcf host | tee -a "$log"
 done
-hlcf flex,wgpu | tee -a "$log"
+hlcf "${HLCF_FRCNN_OTHER_ENGINES:-flex,wgpu}" | tee -a "$log"
 python3 - "$log" <<'PY'
 import json, re, statistics, sys
 mm, eng = [], {}

@@ -244,8 +244,10 @@ impl HostConv {
             let kc = k * cin;
             let (m, w, start) = (x.h * wp, x.w, out.at(0, 0));
             let first = x.at(0, 0) - (k / 2) * (wp + 1) * cin; // tap (0, 0) of output pixel 0
-            out.data[start..start + m * cout].par_chunks_mut(TASK_ROWS * cout).enumerate().for_each(|(t, dst)| {
-                let (o0, rows) = (t * TASK_ROWS, dst.len() / cout);
+            // at least 4 tasks per thread where the map allows (layer4's maps are 13 x 42)
+            let task = m.div_ceil(4 * rayon::current_num_threads()).clamp(128, TASK_ROWS);
+            out.data[start..start + m * cout].par_chunks_mut(task * cout).enumerate().for_each(|(t, dst)| {
+                let (o0, rows) = (t * task, dst.len() / cout);
                 for dy in 0..k {
                     let l = View::rows(first + (dy * wp + o0) * cin, cin);
                     let r = View::rows(dy * kc * cout, cout);
@@ -263,7 +265,7 @@ impl HostConv {
             // im2col blocks of whole output rows (about 2 * TASK_ROWS pixels per task)
             let (ho, wo) = (out.h, out.w);
             let row = out.wp() * cout;
-            let rows_per_task = (2 * TASK_ROWS / wo).max(1);
+            let rows_per_task = (2 * TASK_ROWS / wo).min(ho.div_ceil(4 * rayon::current_num_threads())).max(1);
             let kk = k * k * cin;
             let (s, p) = (self.stride as isize, (k / 2) as isize);
             let (h, w) = (x.h as isize, x.w as isize);

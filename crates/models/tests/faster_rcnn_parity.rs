@@ -127,14 +127,14 @@ fn run_on(f: &Fixture, dev: &Device, engine: Engine, name: &str, padded: Option<
 
     let (backbone, neck, rpn) = m.stage_one(&input, true).expect("stage one");
     for (i, c) in backbone.iter().enumerate() {
-        check_map(&format!("backbone.{i}"), &c.data, &f.io[&format!("backbone.{i}")], name);
+        check_map(&format!("backbone.{i}"), &c.to_chw(), &f.io[&format!("backbone.{i}")], name);
     }
     for (i, p) in neck.iter().enumerate() {
-        check_map(&format!("neck.{i}"), &p.data, &f.io[&format!("neck.{i}")], name);
+        check_map(&format!("neck.{i}"), &p.to_chw(), &f.io[&format!("neck.{i}")], name);
     }
     for (i, (c, r)) in rpn.iter().enumerate() {
-        check_map(&format!("rpn_cls.{i}"), &c.data, &f.io[&format!("rpn_cls.{i}")], name);
-        check_map(&format!("rpn_reg.{i}"), &r.data, &f.io[&format!("rpn_reg.{i}")], name);
+        check_map(&format!("rpn_cls.{i}"), &c.to_chw(), &f.io[&format!("rpn_cls.{i}")], name);
+        check_map(&format!("rpn_reg.{i}"), &r.to_chw(), &f.io[&format!("rpn_reg.{i}")], name);
     }
 
     // proposals: each of mmdet's top 100 is one of ours (IoU > 0.99, score within 1e-4), found

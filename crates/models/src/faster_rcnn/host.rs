@@ -54,20 +54,47 @@ impl HostBottleneck {
         Ok(HostBottleneck { conv1: folded(&b.conv1, &b.bn1)?, conv2: folded(&b.conv2, &b.bn2)?, conv3: folded(&b.conv3, &b.bn3)?, down })
     }
 
-    fn forward(&self, x: &Padded) -> Padded {
-        let run = |c: &HostConv, x: &Padded, epi: Epilogue| {
-            let (h, w) = c.out_size(x);
-            c.forward(x, Padded::zeros(h, w, c.cout), epi)
-        };
-        let a = run(&self.conv1, x, Epilogue::Relu);
-        let b = run(&self.conv2, &a, Epilogue::Relu);
-        drop(a);
-        match &self.down {
+    fn forward(&self, x: &Padded, pool: &MapPool) -> Padded {
+        let a = conv_on(&self.conv1, x, Epilogue::Relu, pool);
+        let b = conv_on(&self.conv2, &a, Epilogue::Relu, pool);
+        pool.put(a);
+        let out = match &self.down {
             Some(d) => {
-                let id = run(d, x, Epilogue::Linear);
-                run(&self.conv3, &b, Epilogue::AddRelu(&id))
+                let id = conv_on(d, x, Epilogue::Linear, pool);
+                let out = conv_on(&self.conv3, &b, Epilogue::AddRelu(&id), pool);
+                pool.put(id);
+                out
             }
-            None => run(&self.conv3, &b, Epilogue::AddRelu(x)),
+            None => conv_on(&self.conv3, &b, Epilogue::AddRelu(x), pool),
+        };
+        pool.put(b);
+        out
+    }
+}
+
+/// Maps of earlier layers and frames, reused by dims: fresh pages (and their zeroing) cost
+/// about as much as a 1x1 conv on this kind of machine. Every producer writes only a map's
+/// interior, so a returned map's border is still zero.
+#[derive(Debug, Default)]
+struct MapPool(std::sync::Mutex<Vec<Padded>>);
+
+/// Maps kept (a bottleneck holds four at once; a frame's largest maps are layer1's).
+const POOL_MAPS: usize = 12;
+
+impl MapPool {
+    fn take(&self, h: usize, w: usize, c: usize) -> Padded {
+        let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        match v.iter().position(|m| (m.h, m.w, m.c) == (h, w, c)) {
+            Some(i) => v.swap_remove(i),
+            None => Padded::zeros(h, w, c),
+        }
+    }
+
+    fn put(&self, m: Padded) {
+        let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        v.push(m);
+        if v.len() > POOL_MAPS {
+            v.remove(0);
         }
     }
 }
@@ -75,6 +102,7 @@ impl HostBottleneck {
 /// The network on the host engine (weights folded once, at load).
 #[derive(Debug)]
 pub struct HostFasterRcnn {
+    pool: MapPool,
     stem: HostConv,
     stages: Vec<Vec<HostBottleneck>>,
     lateral: Vec<HostConv>,
@@ -88,13 +116,19 @@ pub struct HostFasterRcnn {
     fc_reg: (Vec<f32>, Vec<f32>, usize),
 }
 
-fn conv_on(c: &HostConv, x: &Padded, epi: Epilogue) -> Padded {
+fn conv_on(c: &HostConv, x: &Padded, epi: Epilogue, pool: &MapPool) -> Padded {
     let (h, w) = c.out_size(x);
-    c.forward(x, Padded::zeros(h, w, c.cout), epi)
+    c.forward(x, pool.take(h, w, c.cout), epi)
 }
 
+/// The interior of a map, channels-last without the border.
 fn to_host_map(p: &Padded) -> HostMap {
-    HostMap { data: p.to_chw(), shape: [p.c, p.h, p.w] }
+    let mut data = Vec::with_capacity(p.h * p.w * p.c);
+    for y in 0..p.h {
+        let at = p.at(y, 0);
+        data.extend_from_slice(&p.data[at..at + p.w * p.c]);
+    }
+    HostMap { data, shape: [p.c, p.h, p.w] }
 }
 
 impl HostFasterRcnn {
@@ -106,6 +140,7 @@ impl HostFasterRcnn {
             .collect::<Result<Vec<_>, _>>()?;
         let head = &net.roi_head.bbox_head;
         Ok(HostFasterRcnn {
+            pool: MapPool::default(),
             stem: folded(&bb.conv1, &bb.bn1)?,
             stages,
             lateral: net.neck.lateral_convs.iter().map(|c| plain(&c.conv)).collect::<Result<_, _>>()?,
@@ -122,38 +157,49 @@ impl HostFasterRcnn {
     /// C2..C5 (kept only with `keep_backbone`), P2..P6 and the RPN's outputs, channels-first.
     #[allow(clippy::type_complexity)]
     pub fn stage_one(&self, input: &[f32], (ph, pw): (usize, usize), keep_backbone: bool) -> (Vec<HostMap>, Vec<HostMap>, Vec<(HostMap, HostMap)>) {
+        let pool = &self.pool;
         let x = Padded::from_chw(input, 3, ph, pw);
-        let stem = conv_on(&self.stem, &x, Epilogue::Relu);
+        let stem = conv_on(&self.stem, &x, Epilogue::Relu, pool);
         drop(x);
         let mut x = max_pool_3x3_s2(&stem);
-        drop(stem);
+        pool.put(stem);
         let mut cs: Vec<Padded> = Vec::with_capacity(4);
         for stage in &self.stages {
             for b in stage {
-                x = b.forward(&x);
+                let y = b.forward(&x, pool);
+                pool.put(std::mem::replace(&mut x, y));
             }
-            cs.push(x.clone());
+            let mut c = pool.take(x.h, x.w, x.c);
+            c.data.copy_from_slice(&x.data);
+            cs.push(c);
         }
-        drop(x);
-        let mut lat: Vec<Padded> = self.lateral.iter().zip(&cs).map(|(l, c)| conv_on(l, c, Epilogue::Linear)).collect();
+        pool.put(x);
+        let mut lat: Vec<Padded> = self.lateral.iter().zip(&cs).map(|(l, c)| conv_on(l, c, Epilogue::Linear, pool)).collect();
         let backbone = if keep_backbone { cs.iter().map(to_host_map).collect() } else { Vec::new() };
-        drop(cs);
+        cs.into_iter().for_each(|c| pool.put(c));
         for i in (1..lat.len()).rev() {
             let (lo, hi) = lat.split_at_mut(i);
             add_upsampled(&mut lo[i - 1], &hi[0]);
         }
-        let mut ps: Vec<Padded> = self.fpn.iter().zip(&lat).map(|(f, l)| conv_on(f, l, Epilogue::Linear)).collect();
-        drop(lat);
+        let mut ps: Vec<Padded> = self.fpn.iter().zip(&lat).map(|(f, l)| conv_on(f, l, Epilogue::Linear, pool)).collect();
+        lat.into_iter().for_each(|l| pool.put(l));
         let p6 = subsample2(ps.last().expect("four FPN levels"));
         ps.push(p6);
         let rpn = ps
             .iter()
             .map(|p| {
-                let h = conv_on(&self.rpn_conv, p, Epilogue::Relu);
-                (to_host_map(&conv_on(&self.rpn_cls, &h, Epilogue::Linear)), to_host_map(&conv_on(&self.rpn_reg, &h, Epilogue::Linear)))
+                let h = conv_on(&self.rpn_conv, p, Epilogue::Relu, pool);
+                let out = (
+                    to_host_map(&conv_on(&self.rpn_cls, &h, Epilogue::Linear, pool)),
+                    to_host_map(&conv_on(&self.rpn_reg, &h, Epilogue::Linear, pool)),
+                );
+                pool.put(h);
+                out
             })
             .collect();
-        (backbone, ps.iter().map(to_host_map).collect(), rpn)
+        let neck = ps.iter().map(to_host_map).collect();
+        ps.into_iter().for_each(|p| pool.put(p));
+        (backbone, neck, rpn)
     }
 
     /// The RoI head on pooled features [n, C * 7 * 7]: (logits, deltas).

@@ -39,11 +39,26 @@ pub struct Detection {
     pub label: usize,
 }
 
-/// A host copy of a channels-first map [C, H, W].
+/// A host copy of a feature map, channels-last: value (y, x, c) at `(y * w + x) * c_count + c`
+/// (RoIAlign reads all channels of a pixel at once). `shape` is [C, H, W].
 #[derive(Debug, Clone)]
 pub struct HostMap {
     pub data: Vec<f32>,
     pub shape: [usize; 3],
+}
+
+impl HostMap {
+    /// Channels-first values [C, H, W] (PyTorch's layout, for comparisons).
+    pub fn to_chw(&self) -> Vec<f32> {
+        let [c, h, w] = self.shape;
+        let mut out = vec![0.0; c * h * w];
+        for (p, px) in self.data.chunks_exact(c).enumerate() {
+            for (ch, &v) in px.iter().enumerate() {
+                out[ch * h * w + p] = v;
+            }
+        }
+        out
+    }
 }
 
 /// Everything between the input and the detections (the parity test compares each).
@@ -74,7 +89,7 @@ pub struct FasterRcnn {
 
 fn host_map(t: Tensor<4>) -> Result<HostMap, Error> {
     let [_, c, h, w] = t.dims();
-    Ok(HostMap { data: to_vec(t)?, shape: [c, h, w] })
+    Ok(HostMap { data: to_vec(t.permute([0, 2, 3, 1]))?, shape: [c, h, w] })
 }
 
 /// Burn paths back to mmdet's names for messages.
@@ -263,15 +278,15 @@ impl FasterRcnn {
             let hw = h * w;
             let base = boxes::base_anchors(stride, &cfg.anchor_ratios, &cfg.anchor_scales);
             let anchors = boxes::grid_anchors(&base, stride, h, w);
-            // (y, x, a) order: index (y * w + x) * A + a
+            // (y, x, a) order, index (y * w + x) * A + a: the maps' own channels-last order
             let scores: Vec<f32> =
-                (0..hw * a).map(|i| 1.0 / (1.0 + (-cls.data[(i % a) * hw + i / a]).exp())).collect();
+                (0..hw * a).map(|i| 1.0 / (1.0 + (-cls.data[i]).exp())).collect();
             let mut order: Vec<usize> = (0..scores.len()).collect();
             order.sort_by(|&p, &q| scores[q].total_cmp(&scores[p]).then(p.cmp(&q)));
             order.truncate(cfg.rpn.nms_pre);
             for i in order {
                 let (loc, k) = (i / a, i % a);
-                let d: [f32; 4] = std::array::from_fn(|j| reg.data[(k * 4 + j) * hw + loc]);
+                let d: [f32; 4] = std::array::from_fn(|j| reg.data[loc * 4 * a + k * 4 + j]);
                 bxs.push(boxes::decode(anchors[i], d, RPN_STDS, max_hw));
                 scs.push(scores[i]);
                 lvl.push(l);
