@@ -32,7 +32,9 @@ pub struct Args {
     #[arg(long)]
     weights: PathBuf,
     /// The model's config as JSON (the reference generator's `*_config.json`, mmdet's key
-    /// names); default: the release's Faster R-CNN R101-FPN (4 anchors, 3 classes).
+    /// names; absent keys keep the release's values); default: the release's Faster R-CNN
+    /// R101-FPN (4 anchors, 3 classes). `{"anchor_ratios": [0.5, 1.0, 2.0], "anchor_scales":
+    /// [8]}` is mmdet's stock 3-anchor model, whose key list a .pth is then checked against.
     #[arg(long)]
     model_config: Option<PathBuf>,
     /// The key list (`key<TAB>[shape]` lines) a .pth must match; default: the release model's.
@@ -106,7 +108,14 @@ pub fn run(args: Args) -> Result<()> {
         let d = args.out.join(folder);
         std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
     }
-    let weights = crate::device::weights_bytes(&args.weights, weights_convert::Model::FasterRcnnR101FpnKitti3Class, args.keys.as_deref())?;
+    // the key list of a .pth: the release's 4-anchor model, or mmdet's stock 3-anchor one
+    // when the model config has three anchors per location (or --keys names another)
+    let contract_model = if config.num_anchors() == 3 {
+        weights_convert::Model::FasterRcnnR101FpnKitti3ClassStock
+    } else {
+        weights_convert::Model::FasterRcnnR101FpnKitti3Class
+    };
+    let weights = crate::device::weights_bytes(&args.weights, contract_model, args.keys.as_deref())?;
     let device = crate::device::burn_device(args.device)?;
     let what = args.weights.display().to_string();
     let load = |device: &burn::tensor::Device| {

@@ -113,7 +113,7 @@ fn bench(name: &str, device: &Device, engine: Engine, img: &ImageU8, runs: usize
         let (props, _) = m.proposals(&rpn, input.img_hw);
         let t_rpn_post = ms(t2);
         let t3 = Instant::now();
-        let (_, cls, reg) = m.roi_stage(&neck, &props).expect("roi stage");
+        let (_, cls, reg) = m.roi_stage(&neck, &props, false).expect("roi stage");
         let t_roi = ms(t3);
         let t4 = Instant::now();
         let dets = m.detections(&props, &cls, &reg, &input);

@@ -10,7 +10,7 @@ mod common;
 use burn::tensor::Device;
 use common::{read_safetensors, rel_err, St};
 use models::faster_rcnn::preprocess::{self, ImageU8, NetInput};
-use models::faster_rcnn::{Detection, FasterRcnn, FasterRcnnConfig};
+use models::faster_rcnn::{Detection, FasterRcnn, FasterRcnnConfig, Neck};
 use models::Engine;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -129,7 +129,7 @@ fn run_on(f: &Fixture, dev: &Device, engine: Engine, name: &str, padded: Option<
     for (i, c) in backbone.iter().enumerate() {
         check_map(&format!("backbone.{i}"), &c.to_chw(), &f.io[&format!("backbone.{i}")], name);
     }
-    for (i, p) in neck.iter().enumerate() {
+    for (i, p) in neck.to_host().expect("neck").iter().enumerate() {
         check_map(&format!("neck.{i}"), &p.to_chw(), &f.io[&format!("neck.{i}")], name);
     }
     for (i, (c, r)) in rpn.iter().enumerate() {
@@ -159,8 +159,16 @@ fn run_on(f: &Fixture, dev: &Device, engine: Engine, name: &str, padded: Option<
     eprintln!("{name}: top-100 proposals worst IoU {worst}; {same} of {} the same rank for rank", rp.len());
 
     // the RoI head on mmdet's own proposals: RoIAlign, the FC layers, the final detections
-    let (feats, cls, reg) = m.roi_stage(&neck, &rp).expect("roi stage");
+    let (feats, cls, reg) = m.roi_stage(&neck, &rp, true).expect("roi stage");
     let first = f.io["roi_feats_first64"].to_f32();
+    // Burn's RoIAlign (on the device) and its host twin agree on the same maps, all 1000 boxes
+    if let Neck::Device(_) = &neck {
+        let host = Neck::Host(neck.to_host().unwrap());
+        let (twin, _, _) = m.roi_stage(&host, &rp, true).expect("host RoIAlign");
+        let (rel, abs) = rel_err(&feats, &twin);
+        eprintln!("{name}: RoIAlign on the device vs its host twin rel {rel:.2e} (abs {abs:.2e})");
+        assert!(rel < 1e-5, "{name}: device RoIAlign differs from the host twin by {rel:.2e}");
+    }
     check_map("roi_feats (first 64)", &feats[..first.len()], &f.io["roi_feats_first64"], name);
     check_map("cls_score", &cls, &f.io["cls_score"], name);
     check_map("bbox_pred", &reg, &f.io["bbox_pred"], name);

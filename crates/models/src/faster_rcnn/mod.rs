@@ -61,6 +61,24 @@ impl HostMap {
     }
 }
 
+/// The FPN's P2..P6: on the host (channels-last) after the CPU engine, on the model's device
+/// after Burn (RoIAlign then runs there too).
+#[derive(Debug, Clone)]
+pub enum Neck {
+    Host(Vec<HostMap>),
+    Device(Vec<Tensor<4>>),
+}
+
+impl Neck {
+    /// The maps on the host (a read-back for `Device`).
+    pub fn to_host(&self) -> Result<Vec<HostMap>, Error> {
+        match self {
+            Neck::Host(m) => Ok(m.clone()),
+            Neck::Device(ts) => ts.iter().map(|t| host_map(t.clone())).collect(),
+        }
+    }
+}
+
 /// Everything between the input and the detections (the parity test compares each).
 #[derive(Debug, Clone, Default)]
 pub struct Intermediates {
@@ -183,35 +201,35 @@ impl FasterRcnn {
     fn run_inner(&self, input: &NetInput, keep: bool) -> Result<(Vec<Detection>, Option<Intermediates>), Error> {
         let (backbone, neck, rpn) = self.stage_one(input, keep)?;
         let (proposals, proposal_scores) = self.proposals(&rpn, input.img_hw);
-        let (roi_feats, cls_score, bbox_pred) = self.roi_stage(&neck, &proposals)?;
+        let (roi_feats, cls_score, bbox_pred) = self.roi_stage(&neck, &proposals, keep)?;
         let dets = self.detections(&proposals, &cls_score, &bbox_pred, input);
-        let inter = keep.then(|| Intermediates {
-            backbone,
-            neck,
-            rpn,
-            proposals,
-            proposal_scores,
-            roi_feats,
-            cls_score,
-            bbox_pred,
-        });
+        let inter = match keep {
+            true => Some(Intermediates {
+                backbone,
+                neck: neck.to_host()?,
+                rpn,
+                proposals,
+                proposal_scores,
+                roi_feats,
+                cls_score,
+                bbox_pred,
+            }),
+            false => None,
+        };
         Ok((dets, inter))
     }
 
-    /// The backbone (its C2..C5 on the host only with `keep_backbone`), the FPN's P2..P6 and the
-    /// RPN's raw outputs, on the host.
+    /// The backbone (its C2..C5 on the host only with `keep_backbone`), the FPN's P2..P6 (where
+    /// the network ran: the host, or the device) and the RPN's raw outputs on the host.
     #[allow(clippy::type_complexity)]
-    pub fn stage_one(
-        &self,
-        input: &NetInput,
-        keep_backbone: bool,
-    ) -> Result<(Vec<HostMap>, Vec<HostMap>, Vec<(HostMap, HostMap)>), Error> {
+    pub fn stage_one(&self, input: &NetInput, keep_backbone: bool) -> Result<(Vec<HostMap>, Neck, Vec<(HostMap, HostMap)>), Error> {
         let (ph, pw) = input.padded_hw;
         if input.data.len() != 3 * ph * pw {
             return Err(Error::Config(format!("input of {} values for 3x{ph}x{pw}", input.data.len())));
         }
         if let Some(h) = &self.host {
-            return Ok(h.stage_one(&input.data, (ph, pw), keep_backbone));
+            let (backbone, neck, rpn) = h.stage_one(&input.data, (ph, pw), keep_backbone);
+            return Ok((backbone, Neck::Host(neck), rpn));
         }
         let x = Tensor::<4>::from_data(TensorData::new(input.data.clone(), [1, 3, ph, pw]), &self.device);
         let (cs, ps) = self.net.features(x);
@@ -226,43 +244,55 @@ impl FasterRcnn {
         for (c, r) in heads {
             rpn.push((host_map(c)?, host_map(r)?));
         }
-        let mut neck = Vec::with_capacity(ps.len());
-        for p in ps {
-            neck.push(host_map(p)?);
-        }
-        Ok((backbone, neck, rpn))
+        Ok((backbone, Neck::Device(ps), rpn))
     }
 
-    /// The RoI head on `proposals`: RoIAlign from the four finest FPN levels ([N, C, 7, 7]),
-    /// then the two FC layers and the class and box layers ([N, classes + 1], [N, 4 classes]).
-    pub fn roi_stage(&self, neck: &[HostMap], proposals: &[Box4]) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>), Error> {
-        if neck.len() < 4 {
-            return Err(Error::Config(format!("RoIAlign needs 4 FPN levels, got {}", neck.len())));
-        }
-        let maps: Vec<roi_align::FeatureMap> = neck[..4]
-            .iter()
-            .zip(&self.config.anchor_strides)
-            .map(|(m, &s)| roi_align::FeatureMap {
-                data: &m.data,
-                channels: m.shape[0],
-                height: m.shape[1],
-                width: m.shape[2],
-                spatial_scale: 1.0 / s as f32,
-            })
-            .collect();
-        let roi_feats = roi_align::extract(&maps, proposals);
+    /// The RoI head on `proposals`: RoIAlign from the four finest FPN levels ([N, C, 7, 7]; on
+    /// the host with `extract`, on the device with `extract_burn`), then the two FC layers and
+    /// the class and box layers: (pooled features, only with `keep_feats`; logits
+    /// [N, classes + 1]; deltas [N, 4 classes]).
+    pub fn roi_stage(&self, neck: &Neck, proposals: &[Box4], keep_feats: bool) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>), Error> {
         let n = proposals.len();
-        if n == 0 {
-            return Ok((roi_feats, Vec::new(), Vec::new()));
+        let strides = &self.config.anchor_strides;
+        match neck {
+            Neck::Host(maps) => {
+                if maps.len() < 4 {
+                    return Err(Error::Config(format!("RoIAlign needs 4 FPN levels, got {}", maps.len())));
+                }
+                let roi_feats = roi_align::extract(&roi_align::host_levels(&maps[..4], strides), proposals);
+                if n == 0 {
+                    return Ok((roi_feats, Vec::new(), Vec::new()));
+                }
+                let (cls, reg) = match &self.host {
+                    Some(h) => h.roi_head(&roi_feats, n),
+                    None => {
+                        let c = self.config.fpn_channels;
+                        let t = Tensor::<4>::from_data(TensorData::new(roi_feats.clone(), [n, c, ROI_SIZE, ROI_SIZE]), &self.device);
+                        let (cls, reg) = self.net.roi_head.bbox_head.forward(t);
+                        (to_vec(cls)?, to_vec(reg)?)
+                    }
+                };
+                Ok((if keep_feats { roi_feats } else { Vec::new() }, cls, reg))
+            }
+            Neck::Device(maps) => {
+                if maps.len() < 4 {
+                    return Err(Error::Config(format!("RoIAlign needs 4 FPN levels, got {}", maps.len())));
+                }
+                if n == 0 {
+                    return Ok((Vec::new(), Vec::new(), Vec::new()));
+                }
+                let levels: Vec<(Tensor<4>, f32)> = maps[..4].iter().zip(strides).map(|(m, &s)| (m.clone(), 1.0 / s as f32)).collect();
+                let feats = roi_align::extract_burn(&levels, proposals);
+                let roi_feats = if keep_feats { to_vec(feats.clone())? } else { Vec::new() };
+                if let Some(h) = &self.host {
+                    // the CPU engine's head on Burn's pooled features (the engines mixed: tests)
+                    let (cls, reg) = h.roi_head(&to_vec(feats)?, n);
+                    return Ok((roi_feats, cls, reg));
+                }
+                let (cls, reg) = self.net.roi_head.bbox_head.forward(feats);
+                Ok((roi_feats, to_vec(cls)?, to_vec(reg)?))
+            }
         }
-        if let Some(h) = &self.host {
-            let (cls, reg) = h.roi_head(&roi_feats, n);
-            return Ok((roi_feats, cls, reg));
-        }
-        let c = self.config.fpn_channels;
-        let t = Tensor::<4>::from_data(TensorData::new(roi_feats.clone(), [n, c, ROI_SIZE, ROI_SIZE]), &self.device);
-        let (cls, reg) = self.net.roi_head.bbox_head.forward(t);
-        Ok((roi_feats, to_vec(cls)?, to_vec(reg)?))
     }
 
     /// mmdet's `RPNHead.predict_by_feat` for one image: per level the `nms_pre` best sigmoid
