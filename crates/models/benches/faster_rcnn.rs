@@ -110,13 +110,13 @@ fn bench(name: &str, device: &Device, engine: Engine, img: &ImageU8, runs: usize
         let (_, neck, rpn) = m.stage_one(&input, false).expect("stage one");
         let t_conv = ms(t1);
         let t2 = Instant::now();
-        let (props, _) = m.proposals(&rpn, input.img_hw);
+        let (props, _) = m.proposals(&rpn, input.img_hw).expect("proposals");
         let t_rpn_post = ms(t2);
         let t3 = Instant::now();
         let (_, cls, reg) = m.roi_stage(&neck, &props, false).expect("roi stage");
         let t_roi = ms(t3);
         let t4 = Instant::now();
-        let dets = m.detections(&props, &cls, &reg, &input);
+        let dets = m.detections(&props, &cls, &reg, &input).expect("detections");
         let t_rcnn_post = ms(t4);
         total.push(ms(t));
         assert_eq!(dets.len(), first.len());

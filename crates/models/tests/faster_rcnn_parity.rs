@@ -139,7 +139,7 @@ fn run_on(f: &Fixture, dev: &Device, engine: Engine, name: &str, padded: Option<
 
     // proposals: each of mmdet's top 100 is one of ours (IoU > 0.99, score within 1e-4), found
     // among our first 110 (scores that tie to float noise may swap ranks)
-    let (props, scores) = m.proposals(&rpn, input.img_hw);
+    let (props, scores) = m.proposals(&rpn, input.img_hw).expect("proposals");
     let rp = boxes(&f.io["proposals"].to_f32());
     let rs = f.io["proposal_scores"].to_f32();
     assert_eq!(props.len(), rp.len(), "{name}: number of proposals");
@@ -172,9 +172,9 @@ fn run_on(f: &Fixture, dev: &Device, engine: Engine, name: &str, padded: Option<
     check_map("roi_feats (first 64)", &feats[..first.len()], &f.io["roi_feats_first64"], name);
     check_map("cls_score", &cls, &f.io["cls_score"], name);
     check_map("bbox_pred", &reg, &f.io["bbox_pred"], name);
-    let dets = m.detections(&rp, &f.io["cls_score"].to_f32(), &f.io["bbox_pred"].to_f32(), &input);
+    let dets = m.detections(&rp, &f.io["cls_score"].to_f32(), &f.io["bbox_pred"].to_f32(), &input).expect("detections");
     check_detections(&dets, f, &format!("{name}: post-processing of mmdet's head outputs"));
-    let dets = m.detections(&rp, &cls, &reg, &input);
+    let dets = m.detections(&rp, &cls, &reg, &input).expect("detections");
     check_detections(&dets, f, &format!("{name}: RoI head on mmdet's proposals"));
 
     // the whole chain on our own proposals
@@ -199,6 +199,43 @@ fn tiny_parity_wgpu() {
     let f = fixture();
     let Some(dev) = common::wgpu_device() else { return };
     run(&f, &dev, Engine::Burn, "wgpu");
+}
+
+/// NMS and soft-NMS with the IoU matrix computed by Burn ops on the device agree with their
+/// host twin (overlaps computed in the loop) on mmdet's 1000 proposals, in 3 groups.
+fn nms_twins_agree(dev: &Device, name: &str) {
+    use models::faster_rcnn::boxes::{iou_matrix_burn, shifted_for_groups, suppress, Overlaps};
+    let f = fixture();
+    let rp = boxes(&f.io["proposals"].to_f32());
+    let rs = f.io["proposal_scores"].to_f32();
+    let groups: Vec<usize> = (0..rp.len()).map(|i| i % 3).collect();
+    let shifted = shifted_for_groups(&rp, &groups);
+    let m = iou_matrix_burn(&shifted, dev).expect("IoU matrix");
+    let mut worst = 0.0f32;
+    for cfg in [r#"{"type": "nms", "iou_threshold": 0.5}"#, r#"{"type": "soft_nms", "iou_threshold": 0.3}"#, r#"{"type": "soft_nms", "iou_threshold": 0.7}"#] {
+        let cfg: models::faster_rcnn::config::NmsConfig = serde_json::from_str(cfg).unwrap();
+        let host = suppress(&shifted, &rs, &cfg, &Overlaps::Host);
+        let device = suppress(&shifted, &rs, &cfg, &Overlaps::Matrix(&m));
+        let hi: Vec<usize> = host.iter().map(|h| h.0).collect();
+        let di: Vec<usize> = device.iter().map(|d| d.0).collect();
+        assert_eq!(hi, di, "{name}: {} {}: kept boxes differ", cfg.kind, cfg.iou_threshold);
+        for (h, d) in host.iter().zip(&device) {
+            worst = worst.max((h.1 - d.1).abs());
+        }
+        eprintln!("{name}: {} {}: {} boxes kept, the same", cfg.kind, cfg.iou_threshold, hi.len());
+    }
+    assert!(worst <= 1e-6, "{name}: decayed scores differ by {worst}");
+}
+
+#[test]
+fn nms_twins_agree_flex() {
+    nms_twins_agree(&Device::flex(), "flex");
+}
+
+#[test]
+fn nms_twins_agree_wgpu() {
+    let Some(dev) = common::wgpu_device() else { return };
+    nms_twins_agree(&dev, "wgpu");
 }
 
 /// Our resize against mmcv's (cv2 bilinear) on the crop the fixture model saw, and at the

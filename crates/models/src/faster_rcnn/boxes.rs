@@ -84,9 +84,30 @@ fn order_desc(scores: &[f32]) -> Vec<usize> {
     o
 }
 
+/// Where the pairwise IoUs of an NMS come from: computed on the host as the loop reaches each
+/// pair (the CPU twin), or one matrix computed on the model's device ([`iou_matrix_burn`]).
+pub enum Overlaps<'a> {
+    Host,
+    /// Row-major [N, N] IoU of the (shifted) boxes.
+    Matrix(&'a [f32]),
+}
+
+impl Overlaps<'_> {
+    fn iou(&self, boxes: &[Box4], areas: &[f32], i: usize, j: usize) -> f32 {
+        match self {
+            Overlaps::Host => iou(&boxes[i], areas[i], &boxes[j], areas[j]),
+            Overlaps::Matrix(m) => m[i * boxes.len() + j],
+        }
+    }
+}
+
 /// mmcv's `nms` (nms_cpu): in descending score order, a box is suppressed by a kept box when
 /// their IoU is above `iou_threshold`. Returns the kept indices in score order.
 pub fn nms(boxes: &[Box4], scores: &[f32], iou_threshold: f32) -> Vec<usize> {
+    nms_with(boxes, scores, iou_threshold, &Overlaps::Host)
+}
+
+pub fn nms_with(boxes: &[Box4], scores: &[f32], iou_threshold: f32, ov: &Overlaps) -> Vec<usize> {
     let order = order_desc(scores);
     let areas: Vec<f32> = boxes.iter().map(area).collect();
     let mut alive = vec![true; order.len()];
@@ -98,11 +119,8 @@ pub fn nms(boxes: &[Box4], scores: &[f32], iou_threshold: f32) -> Vec<usize> {
         let i = order[oi];
         keep.push(i);
         for oj in oi + 1..order.len() {
-            if alive[oj] {
-                let j = order[oj];
-                if iou(&boxes[i], areas[i], &boxes[j], areas[j]) > iou_threshold {
-                    alive[oj] = false;
-                }
+            if alive[oj] && ov.iou(boxes, &areas, i, order[oj]) > iou_threshold {
+                alive[oj] = false;
             }
         }
     }
@@ -115,11 +133,14 @@ pub fn nms(boxes: &[Box4], scores: &[f32], iou_threshold: f32) -> Vec<usize> {
 /// when IoU >= threshold); a box whose score falls under `min_score` is replaced by the last box,
 /// which is then examined in that slot. Returns (original index, decayed score) in selection order.
 pub fn soft_nms(boxes: &[Box4], scores: &[f32], cfg: &NmsConfig) -> Vec<(usize, f32)> {
-    let mut b: Vec<Box4> = boxes.to_vec();
+    soft_nms_with(boxes, scores, cfg, &Overlaps::Host)
+}
+
+pub fn soft_nms_with(boxes: &[Box4], scores: &[f32], cfg: &NmsConfig, ov: &Overlaps) -> Vec<(usize, f32)> {
+    let areas: Vec<f32> = boxes.iter().map(area).collect();
     let mut sc: Vec<f32> = scores.to_vec();
-    let mut ar: Vec<f32> = boxes.iter().map(area).collect();
     let mut ind: Vec<usize> = (0..boxes.len()).collect();
-    let mut n = b.len();
+    let mut n = ind.len();
     let mut out = Vec::new();
     let mut i = 0;
     while i < n {
@@ -129,15 +150,12 @@ pub fn soft_nms(boxes: &[Box4], scores: &[f32], cfg: &NmsConfig) -> Vec<(usize, 
                 mp = p;
             }
         }
-        b.swap(i, mp);
         sc.swap(i, mp);
-        ar.swap(i, mp);
         ind.swap(i, mp);
         out.push((ind[i], sc[i]));
-        let (bi, ai) = (b[i], ar[i]);
         let mut pos = i + 1;
         while pos < n {
-            let ovr = iou(&bi, ai, &b[pos], ar[pos]);
+            let ovr = ov.iou(boxes, &areas, ind[i], ind[pos]);
             let weight = match cfg.method.as_str() {
                 "naive" => {
                     if ovr >= cfg.iou_threshold {
@@ -158,9 +176,7 @@ pub fn soft_nms(boxes: &[Box4], scores: &[f32], cfg: &NmsConfig) -> Vec<(usize, 
             sc[pos] *= weight;
             if sc[pos] < cfg.min_score {
                 let last = n - 1;
-                b[pos] = b[last];
                 sc[pos] = sc[last];
-                ar[pos] = ar[last];
                 ind[pos] = ind[last];
                 n -= 1;
             } else {
@@ -172,27 +188,70 @@ pub fn soft_nms(boxes: &[Box4], scores: &[f32], cfg: &NmsConfig) -> Vec<(usize, 
     out
 }
 
-/// mmcv's `batched_nms` (fewer than 10,000 boxes): each box is shifted by `group * (max
-/// coordinate + 1)` in f32 so that groups never overlap, and one NMS runs on the shifted boxes.
-/// Returns (index, score) in the NMS's output order; soft-NMS's scores are the decayed ones.
-pub fn batched_nms(boxes: &[Box4], scores: &[f32], groups: &[usize], cfg: &NmsConfig) -> Vec<(usize, f32)> {
-    if boxes.is_empty() {
-        return Vec::new();
-    }
+/// The boxes of mmcv's `batched_nms` (fewer than 10,000): each shifted by `group * (max
+/// coordinate + 1)` in f32, so that groups never overlap.
+pub fn shifted_for_groups(boxes: &[Box4], groups: &[usize]) -> Vec<Box4> {
     let max_coord = boxes.iter().flat_map(|b| b.iter().copied()).fold(f32::NEG_INFINITY, f32::max);
-    let shifted: Vec<Box4> = boxes
+    boxes
         .iter()
         .zip(groups)
         .map(|(b, &g)| {
             let off = g as f32 * (max_coord + 1.0);
             [b[0] + off, b[1] + off, b[2] + off, b[3] + off]
         })
-        .collect();
-    if cfg.kind == "soft_nms" {
-        soft_nms(&shifted, scores, cfg)
-    } else {
-        nms(&shifted, scores, cfg.iou_threshold).into_iter().map(|i| (i, scores[i])).collect()
+        .collect()
+}
+
+/// mmcv's `batched_nms`: one NMS (or soft-NMS) on the group-shifted boxes. Returns (index,
+/// score) in the NMS's output order; soft-NMS's scores are the decayed ones.
+pub fn batched_nms(boxes: &[Box4], scores: &[f32], groups: &[usize], cfg: &NmsConfig) -> Vec<(usize, f32)> {
+    if boxes.is_empty() {
+        return Vec::new();
     }
+    suppress(&shifted_for_groups(boxes, groups), scores, cfg, &Overlaps::Host)
+}
+
+/// The configured suppression on (already shifted) boxes.
+pub fn suppress(shifted: &[Box4], scores: &[f32], cfg: &NmsConfig, ov: &Overlaps) -> Vec<(usize, f32)> {
+    if cfg.kind == "soft_nms" {
+        soft_nms_with(shifted, scores, cfg, ov)
+    } else {
+        nms_with(shifted, scores, cfg.iou_threshold, ov).into_iter().map(|i| (i, scores[i])).collect()
+    }
+}
+
+/// Values of one block of the device IoU matrix (lavapipe binds at most 128 MiB).
+const IOU_BLOCK_VALUES: usize = 8 << 20;
+
+/// The [N, N] IoU matrix of `boxes` with Burn ops on `device`, in mmcv's f32 order of operations
+/// (w = max(0, min(x2) - max(x1)), inter = w h, inter / (area_i + area_j - inter)), by blocks of
+/// rows. The parallel half of an NMS; the greedy selection stays on the host ([`Overlaps`]).
+pub fn iou_matrix_burn(boxes: &[Box4], device: &burn::tensor::Device) -> Result<Vec<f32>, crate::Error> {
+    use burn::tensor::{Tensor, TensorData};
+    let n = boxes.len();
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let flat: Vec<f32> = boxes.iter().flatten().copied().collect();
+    let all = Tensor::<2>::from_data(TensorData::new(flat, [n, 4]), device);
+    let col = |t: &Tensor<2>, k: usize| t.clone().narrow(1, k, 1); // [m, 1]
+    let (x1, y1, x2, y2) = (col(&all, 0).transpose(), col(&all, 1).transpose(), col(&all, 2).transpose(), col(&all, 3).transpose()); // [1, n]
+    let area = (x2.clone() - x1.clone()) * (y2.clone() - y1.clone()); // [1, n]
+    let rows = (IOU_BLOCK_VALUES / n).max(1);
+    let mut out = Vec::with_capacity(n * n);
+    for r0 in (0..n).step_by(rows) {
+        let m = rows.min(n - r0);
+        let blk = all.clone().narrow(0, r0, m);
+        let (a1, b1, a2, b2) = (col(&blk, 0), col(&blk, 1), col(&blk, 2), col(&blk, 3)); // [m, 1]
+        let area_a = (a2.clone() - a1.clone()) * (b2.clone() - b1.clone());
+        let e = |t: Tensor<2>| t.expand([m, n]);
+        let w = (e(a2).min_pair(e(x2.clone())) - e(a1).max_pair(e(x1.clone()))).clamp_min(0.0);
+        let h = (e(b2).min_pair(e(y2.clone())) - e(b1).max_pair(e(y1.clone()))).clamp_min(0.0);
+        let inter = w * h;
+        let iou = inter.clone() / (e(area_a) + e(area.clone()) - inter);
+        out.extend(crate::pointpillars::to_vec(iou)?);
+    }
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -200,9 +200,9 @@ impl FasterRcnn {
 
     fn run_inner(&self, input: &NetInput, keep: bool) -> Result<(Vec<Detection>, Option<Intermediates>), Error> {
         let (backbone, neck, rpn) = self.stage_one(input, keep)?;
-        let (proposals, proposal_scores) = self.proposals(&rpn, input.img_hw);
+        let (proposals, proposal_scores) = self.proposals(&rpn, input.img_hw)?;
         let (roi_feats, cls_score, bbox_pred) = self.roi_stage(&neck, &proposals, keep)?;
-        let dets = self.detections(&proposals, &cls_score, &bbox_pred, input);
+        let dets = self.detections(&proposals, &cls_score, &bbox_pred, input)?;
         let inter = match keep {
             true => Some(Intermediates {
                 backbone,
@@ -295,10 +295,24 @@ impl FasterRcnn {
         }
     }
 
+    /// mmcv's `batched_nms`: on a GPU the IoU matrix is computed there (Burn ops) and the
+    /// selection runs on the host; on the CPU all on the host.
+    fn batched_nms(&self, bxs: &[Box4], scores: &[f32], groups: &[usize], cfg: &config::NmsConfig) -> Result<Vec<(usize, f32)>, Error> {
+        if bxs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let shifted = boxes::shifted_for_groups(bxs, groups);
+        if self.device != Device::flex() {
+            let m = crate::guarded("Faster R-CNN: NMS overlaps", &self.device, || boxes::iou_matrix_burn(&shifted, &self.device))?;
+            return Ok(boxes::suppress(&shifted, scores, cfg, &boxes::Overlaps::Matrix(&m)));
+        }
+        Ok(boxes::suppress(&shifted, scores, cfg, &boxes::Overlaps::Host))
+    }
+
     /// mmdet's `RPNHead.predict_by_feat` for one image: per level the `nms_pre` best sigmoid
     /// scores, decoded from their anchors, empty boxes dropped, NMS over all levels (kept apart
     /// by level), the best `max_per_img`.
-    pub fn proposals(&self, rpn: &[(HostMap, HostMap)], img_hw: (usize, usize)) -> (Vec<Box4>, Vec<f32>) {
+    pub fn proposals(&self, rpn: &[(HostMap, HostMap)], img_hw: (usize, usize)) -> Result<(Vec<Box4>, Vec<f32>), Error> {
         let cfg = &self.config;
         let a = cfg.num_anchors();
         let max_hw = (img_hw.0 as f32, img_hw.1 as f32);
@@ -329,14 +343,14 @@ impl FasterRcnn {
             scs = keep.iter().map(|&i| scs[i]).collect();
             lvl = keep.iter().map(|&i| lvl[i]).collect();
         }
-        let kept = boxes::batched_nms(&bxs, &scs, &lvl, &cfg.rpn.nms);
-        kept.into_iter().take(cfg.rpn.max_per_img).map(|(i, s)| (bxs[i], s)).unzip()
+        let kept = self.batched_nms(&bxs, &scs, &lvl, &cfg.rpn.nms)?;
+        Ok(kept.into_iter().take(cfg.rpn.max_per_img).map(|(i, s)| (bxs[i], s)).unzip())
     }
 
     /// mmdet's `BBoxHead.predict_by_feat` + `multiclass_nms`: softmax scores, class-specific
     /// decoding clipped to the resized image, rescaled to the original, scores above
     /// `score_thr`, the suppression over all classes (kept apart by class), `max_per_img`.
-    pub fn detections(&self, proposals: &[Box4], cls_score: &[f32], bbox_pred: &[f32], input: &NetInput) -> Vec<Detection> {
+    pub fn detections(&self, proposals: &[Box4], cls_score: &[f32], bbox_pred: &[f32], input: &NetInput) -> Result<Vec<Detection>, Error> {
         let cfg = &self.config;
         let k = cfg.num_classes;
         let max_hw = (input.img_hw.0 as f32, input.img_hw.1 as f32);
@@ -359,10 +373,11 @@ impl FasterRcnn {
                 labels.push(j);
             }
         }
-        let kept = boxes::batched_nms(&bxs, &scs, &labels, &cfg.rcnn.nms);
-        kept.into_iter()
+        let kept = self.batched_nms(&bxs, &scs, &labels, &cfg.rcnn.nms)?;
+        Ok(kept
+            .into_iter()
             .take(cfg.rcnn.max_per_img)
             .map(|(i, s)| Detection { bbox: bxs[i], score: s, label: labels[i] })
-            .collect()
+            .collect())
     }
 }
