@@ -62,6 +62,25 @@ pub fn burn_device(choice: DeviceChoice) -> Result<burn::tensor::Device> {
     burn_device_on(gpu_context(choice, "the networks")?.as_ref(), choice)
 }
 
+/// A network loaded by `load` on `device`; with `--device auto`, a GPU that cannot take it is a
+/// one-line notice and the CPU takes over.
+pub fn load_network<M>(device: &burn::tensor::Device, choice: DeviceChoice, what: &str, load: impl Fn(&burn::tensor::Device) -> Result<M>) -> Result<M> {
+    match load(device) {
+        Ok(m) => Ok(m),
+        Err(e) if falls_back(device, choice) => {
+            eprintln!("notice: {}; {what} runs on the CPU", crate::panics::one_line(&e));
+            load(&burn::tensor::Device::flex())
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// Whether a network's failure on `device` moves it to the CPU: a GPU under `--device auto`
+/// (under `--device gpu` the frame fails instead, naming the stage).
+pub fn falls_back(device: &burn::tensor::Device, choice: DeviceChoice) -> bool {
+    is_gpu(device) && choice == DeviceChoice::Auto
+}
+
 /// Whether `d` is a GPU device (not flex).
 pub fn is_gpu(d: &burn::tensor::Device) -> bool {
     *d != burn::tensor::Device::flex()

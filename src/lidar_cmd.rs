@@ -66,14 +66,7 @@ pub fn run(args: Args) -> Result<()> {
             .map_err(|e| crate::panics::with_quiet(e.into()))
             .with_context(|| format!("loading {}", args.weights.display()))
     };
-    let mut model = match load(&device) {
-        Ok(m) => m,
-        Err(e) if crate::device::is_gpu(&device) && args.device == crate::device::DeviceChoice::Auto => {
-            eprintln!("notice: {}; PointPillars runs on the CPU", crate::panics::one_line(&e));
-            load(&burn::tensor::Device::flex())?
-        }
-        Err(e) => return Err(e),
-    };
+    let mut model = crate::device::load_network(&device, args.device, "PointPillars", &load)?;
     let say_engine = |m: &models::PointPillars| {
         eprintln!("PointPillars: {}", match m.engine() {
             models::Engine::Host => "the CPU's host engine",
@@ -97,7 +90,7 @@ pub fn run(args: Args) -> Result<()> {
                 Ok(d) => d,
                 // A GPU that fails at run time: with --device auto, the CPU takes over for
                 // this frame and the rest; with --device gpu, the frame fails, naming the stage.
-                Err(e) if crate::device::is_gpu(model.device()) && args.device == crate::device::DeviceChoice::Auto => {
+                Err(e) if crate::device::falls_back(model.device(), args.device) => {
                     let e = crate::panics::with_quiet(e.into());
                     pb.suspend(|| eprintln!("notice: {}; PointPillars continues on the CPU", crate::panics::one_line(&e)));
                     model = load(&burn::tensor::Device::flex())?;

@@ -123,14 +123,7 @@ pub fn run(args: Args) -> Result<()> {
             .map_err(|e| crate::panics::with_quiet(e.into()))
             .with_context(|| format!("loading {what}"))
     };
-    let mut model = match load(&device) {
-        Ok(m) => m,
-        Err(e) if crate::device::is_gpu(&device) && args.device == crate::device::DeviceChoice::Auto => {
-            eprintln!("notice: {}; Faster R-CNN runs on the CPU", crate::panics::one_line(&e));
-            load(&burn::tensor::Device::flex())?
-        }
-        Err(e) => return Err(e),
-    };
+    let mut model = crate::device::load_network(&device, args.device, "Faster R-CNN", &load)?;
     let say_device = |m: &FasterRcnn| {
         eprintln!("Faster R-CNN: {}", if crate::device::is_gpu(m.device()) { "Burn on the GPU (wgpu)" } else { "Burn on the CPU (flex)" })
     };
@@ -146,7 +139,7 @@ pub fn run(args: Args) -> Result<()> {
                 let img = read_rgb(&root.path(folder, id, "png"))?;
                 let dets = match model.detect(&img) {
                     Ok(d) => d,
-                    Err(e) if crate::device::is_gpu(model.device()) && args.device == crate::device::DeviceChoice::Auto => {
+                    Err(e) if crate::device::falls_back(model.device(), args.device) => {
                         let e = crate::panics::with_quiet(e.into());
                         pb.suspend(|| eprintln!("notice: {}; Faster R-CNN continues on the CPU", crate::panics::one_line(&e)));
                         model = load(&burn::tensor::Device::flex())?;

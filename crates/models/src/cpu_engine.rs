@@ -478,76 +478,6 @@ mod tests {
             .collect()
     }
 
-    /// relu(conv3x3(x, pad 1, stride) + b) in f64, x and out channels-first.
-    fn naive(x: &[f32], h: usize, w: usize, cin: usize, wt: &[f32], b: &[f32], cout: usize, stride: usize) -> (Vec<f64>, usize, usize) {
-        let (ho, wo) = ((h - 1) / stride + 1, (w - 1) / stride + 1);
-        let mut out = vec![0.0; cout * ho * wo];
-        for co in 0..cout {
-            for yo in 0..ho {
-                for xo in 0..wo {
-                    let mut acc = b[co] as f64;
-                    for ci in 0..cin {
-                        for dy in 0..3 {
-                            for dx in 0..3 {
-                                let (y, xx) = ((yo * stride + dy) as isize - 1, (xo * stride + dx) as isize - 1);
-                                if y >= 0 && xx >= 0 && (y as usize) < h && (xx as usize) < w {
-                                    acc += wt[((co * cin + ci) * 3 + dy) * 3 + dx] as f64
-                                        * x[(ci * h + y as usize) * w + xx as usize] as f64;
-                                }
-                            }
-                        }
-                    }
-                    out[(co * ho + yo) * wo + xo] = acc.max(0.0);
-                }
-            }
-        }
-        (out, ho, wo)
-    }
-
-    /// Host conv == the naive conv, on maps wide enough to split into several tasks, with odd
-    /// sizes, and with the border of the output exactly zero.
-    #[test]
-    fn conv_matches_naive() {
-        for (h, w, stride) in [(4, 601, 1), (9, 600, 2), (7, 5, 1), (5, 7, 2), (1, 1, 1), (1, 1, 2)] {
-            let (cin, cout) = (3, 5);
-            let x = values(cin * h * w, (h * w * stride) as u64);
-            let wt = values(cout * cin * 9, 7);
-            let b = values(cout, 9);
-            let hc = HostConv::from_weights(&wt, [cout, cin, 3, 3], &b, stride).unwrap();
-            let mut input = Padded::zeros(h, w, cin);
-            for ci in 0..cin {
-                for y in 0..h {
-                    for xx in 0..w {
-                        let at = input.at(y, xx) + ci;
-                        input.data[at] = x[(ci * h + y) * w + xx];
-                    }
-                }
-            }
-            let (oh, ow) = hc.out_size(&input);
-            let out = hc.forward(&input, Padded::zeros(oh, ow, cout), Epilogue::Relu);
-            // a reused map (stale interior, zero border) gives the same result
-            let mut stale = Padded::zeros(oh, ow, cout);
-            for y in 0..oh {
-                let at = stale.at(y, 0);
-                stale.data[at..at + ow * cout].fill(f32::NAN);
-            }
-            let again = hc.forward(&input, stale, Epilogue::Relu);
-            assert!(again.data.iter().zip(&out.data).all(|(a, b)| a.to_bits() == b.to_bits()), "reused map differs");
-            let (want, ho, wo) = naive(&x, h, w, cin, &wt, &b, cout, stride);
-            assert_eq!((out.h, out.w, out.c), (ho, wo, cout));
-            let got = out.to_chw();
-            let worst = got.iter().zip(&want).map(|(&g, &r)| (g as f64 - r).abs()).fold(0.0, f64::max);
-            assert!(worst < 1e-5, "h {h} w {w} stride {stride}: max |diff| {worst}");
-            // everything outside the interior is zero (the next conv's padding)
-            let mut border = out.data.clone();
-            for y in 0..ho {
-                let at = out.at(y, 0);
-                border[at..at + wo * cout].fill(0.0);
-            }
-            assert!(border.iter().all(|&v| v == 0.0), "h {h} w {w} stride {stride}: non-zero border");
-        }
-    }
-
     #[test]
     fn unsupported_conv_is_reported() {
         let err = HostConv::from_weights(&[0.0; 32], [2, 2, 4, 4], &[0.0; 2], 1).unwrap_err();
@@ -583,12 +513,13 @@ mod tests {
         (out, ho, wo)
     }
 
-    /// 1x1, 3x3 and 7x7 convs, stride 1 and 2, with each epilogue, against the naive conv; the
-    /// output border stays zero.
+    /// 1x1, 3x3 and 7x7 convs, stride 1 and 2, with each epilogue, against the naive conv, on
+    /// maps wide enough to split into several tasks and with odd sizes; the output border stays
+    /// zero, and a reused output map gives the same values.
     #[test]
     fn general_convs_match_naive() {
         for (k, stride) in [(1, 1), (1, 2), (3, 1), (3, 2), (7, 2), (7, 1)] {
-            for (h, w) in [(9, 601), (5, 7), (1, 1), (2, 3)] {
+            for (h, w) in [(4, 601), (9, 600), (5, 7), (7, 5), (1, 1), (2, 3)] {
                 let (cin, cout) = (3, 4);
                 let x = values(cin * h * w, (h * w * k + stride) as u64);
                 let wt = values(cout * cin * k * k, 7);
@@ -602,6 +533,14 @@ mod tests {
                 assert_eq!((oh, ow), (ho, wo));
                 for (name, epi) in [("linear", Epilogue::Linear), ("relu", Epilogue::Relu), ("add_relu", Epilogue::AddRelu(&id))] {
                     let out = hc.forward(&input, Padded::zeros(oh, ow, cout), epi);
+                    // a reused map (stale interior, zero border) gives the same result
+                    let mut stale = Padded::zeros(oh, ow, cout);
+                    for y in 0..oh {
+                        let at = stale.at(y, 0);
+                        stale.data[at..at + ow * cout].fill(f32::NAN);
+                    }
+                    let again = hc.forward(&input, stale, epi);
+                    assert!(again.data.iter().zip(&out.data).all(|(a, b)| a.to_bits() == b.to_bits()), "k {k} stride {stride} {name}: reused map differs");
                     let got = out.to_chw();
                     let worst = got
                         .iter()
