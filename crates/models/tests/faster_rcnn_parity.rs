@@ -324,3 +324,34 @@ fn full_size_parity() {
         run_on(&f, &Device::flex(), Engine::Burn, &format!("{view} flex"), Some([3, 416, 1344]));
     }
 }
+
+/// mmdet's stock 3-anchor layout (ratios 0.5, 1, 2, scale 8) is the same code, its anchor count
+/// taken from the config: a random tiny stock model, saved under mmdet's names and PyTorch's
+/// layouts, loads back with the checks and gives the same detections.
+#[test]
+fn the_stock_three_anchor_layout_loads() {
+    use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot};
+    let f = fixture();
+    let mut cfg = f.config.clone();
+    cfg.anchor_ratios = vec![0.5, 1.0, 2.0];
+    cfg.anchor_scales = vec![8.0];
+    assert_eq!(cfg.num_anchors(), 3);
+    let dev = Device::flex();
+    let m = FasterRcnn::new_random(cfg.clone(), &dev).unwrap();
+    let mut tensors = BTreeMap::new();
+    for t in m.net().collect(None, Some(Box::new(BurnToPyTorchAdapter)), true) {
+        let (name, dtype, shape, _, bytes) = t.into_parts().unwrap();
+        assert_eq!(dtype, burn::tensor::DType::F32, "{name}");
+        // Vec<Layer> entries carry their variant in Burn's path (downsample.0.Conv.weight)
+        let name = name.replace(".Conv.", ".").replace(".Norm.", ".");
+        tensors.insert(name, St { dtype: "F32".into(), shape: shape.iter().copied().collect(), bytes: bytes.to_vec() });
+    }
+    assert_eq!(tensors["rpn_head.rpn_cls.weight"].shape, vec![3, 16, 1, 1]);
+    assert_eq!(tensors["rpn_head.rpn_reg.weight"].shape, vec![12, 16, 1, 1]);
+    assert!(tensors.contains_key("backbone.layer3.22.bn3.running_var"), "ResNet-101's 23 bottlenecks in layer3");
+    let loaded = FasterRcnn::load_bytes(cfg, common::safetensors_bytes(&tensors), "stock.safetensors", &dev).expect("stock layout loads");
+    let input = reference_input(&f);
+    let (want, got) = (m.run(&input, false).unwrap().0, loaded.run(&input, false).unwrap().0);
+    assert!(!want.is_empty(), "the random stock model detects nothing: the comparison would be empty");
+    assert_eq!(want, got);
+}
