@@ -238,8 +238,8 @@ fn nms_twins_agree_wgpu() {
     nms_twins_agree(&dev, "wgpu");
 }
 
-/// Our resize against mmcv's (cv2 bilinear) on the crop the fixture model saw, and at the
-/// release's scale on the real 1242x375 image_2 and image_3 of 000107.
+/// Our resize equals mmcv's (cv2 bilinear, 8 bits) on the crop the fixture model saw, and at
+/// the release's scale on the real 1242x375 image_2 and image_3 of 000107 (every 4th row).
 #[test]
 fn resize_matches_mmcv() {
     let f = fixture();
@@ -255,7 +255,7 @@ fn resize_matches_mmcv() {
     };
     let (n, max) = diff(&resized.data, &want.data);
     eprintln!("crop {}x{}: {n} of {} values differ, by at most {max}", want.width, want.height, want.data.len());
-    assert!(max <= 1, "crop: resize off by {max} grey levels");
+    assert_eq!((n, max), (0, 0), "crop: the resize differs from mmcv's");
 
     let rows = read_safetensors(&dir().join("resize_release.safetensors"));
     for view in ["image_2", "image_3"] {
@@ -275,7 +275,7 @@ fn resize_matches_mmcv() {
             .collect();
         let (n, max) = diff(&ours, &want.data);
         eprintln!("{view} {}x{}: {n} of {} values differ, by at most {max}", resized.width, resized.height, ours.len());
-        assert!(max <= 1, "{view}: resize off by {max} grey levels");
+        assert_eq!((n, max), (0, 0), "{view}: the resize differs from mmcv's");
     }
 }
 

@@ -3,8 +3,8 @@
 //! the normalised image to a multiple of 32).
 //!
 //! The resize reproduces OpenCV's `resize(INTER_LINEAR)` on 8-bit images: 11-bit fixed-point
-//! weights, an exact integer horizontal pass, and the vertical pass in the two roundings OpenCV
-//! uses (its 128-bit SIMD loop for most of each row, the scalar formula for the row's tail).
+//! weights, an exact integer horizontal pass, and the vertical pass in the rounding of OpenCV's
+//! 8-bit specialisation (its SIMD loop and its scalar tail compute the same).
 //! Hand-written because no Rust crate reproduces OpenCV's rounding, and the parity test needs it
 //! (the `image` crate's bilinear filter differs by several grey levels).
 
@@ -87,29 +87,15 @@ pub fn resize_bilinear(img: &ImageU8, nw: usize, nh: usize) -> ImageU8 {
         out
     };
     let rows: Vec<Vec<i32>> = (0..h).map(hrow).collect();
-    // OpenCV's SIMD loops (16 bytes, then 8) cover x < simd_end; the scalar tail does the rest
-    let mut simd_end = 0usize;
-    while row_len >= 16 && simd_end <= row_len - 16 {
-        simd_end += 16;
-    }
-    while row_len > 8 && simd_end < row_len - 8 {
-        simd_end += 8;
-    }
     let mut data = vec![0u8; nh * row_len];
     for (dy, &(sy, b0, b1)) in yt.iter().enumerate() {
         let clamp = |v: i64| v.clamp(0, h as i64 - 1) as usize;
         let (s0, s1) = (&rows[clamp(sy)], &rows[clamp(sy + 1)]);
         let dst = &mut data[dy * row_len..(dy + 1) * row_len];
         for x in 0..row_len {
-            let v = if x < simd_end {
-                // v_mul_hi(S >> 4, beta) summed, then a rounding shift by 2
-                let m0 = ((s0[x] >> 4) * b0) >> 16;
-                let m1 = ((s1[x] >> 4) * b1) >> 16;
-                ((m0 + m1 + 2) >> 2) as i64
-            } else {
-                // FixedPtCast<int, uchar, 22>
-                (s0[x] as i64 * b0 as i64 + s1[x] as i64 * b1 as i64 + (1 << 21)) >> 22
-            };
+            // OpenCV's 8-bit specialisation, the same in its SIMD loop and its scalar tail:
+            // (v_mul_hi(S0 >> 4, b0) + v_mul_hi(S1 >> 4, b1) + 2) >> 2
+            let v = ((((s0[x] >> 4) * b0) >> 16) + (((s1[x] >> 4) * b1) >> 16) + 2) >> 2;
             dst[x] = v.clamp(0, 255) as u8;
         }
     }
