@@ -137,3 +137,23 @@ fn rgb_on_the_default_device_gives_the_cpu_result() {
         assert!(best > 0.99, "CPU box {i} ({} {:?}, score {:?}): best GPU match IoU {best:.5}", a.kind, a.bbox, a.score);
     }
 }
+
+/// A model config (an untrusted file) that asks for absurd sizes is refused before anything is
+/// allocated, naming the key and the file.
+#[test]
+fn an_oversized_model_config_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = d.path().join("huge.json");
+    std::fs::write(&cfg, r#"{"base_channels": 100000000}"#).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_hlcf"))
+        .current_dir(testdata::repo())
+        .args(["rgb", "--data", "data/sample", "--device", "cpu", "--weights", &format!("{FX}/tiny.pth"), "--model-config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(d.path().join("out"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && !err.contains("panicked"), "{err}");
+    assert!(err.contains("base_channels") && err.contains("huge.json"), "{err}");
+}

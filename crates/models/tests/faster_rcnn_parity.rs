@@ -355,3 +355,23 @@ fn the_stock_three_anchor_layout_loads() {
     assert!(!want.is_empty(), "the random stock model detects nothing: the comparison would be empty");
     assert_eq!(want, got);
 }
+
+/// Images the model cannot take are errors that say why, not panics.
+#[test]
+fn degenerate_images_are_errors() {
+    let f = fixture();
+    let m = FasterRcnn::load_bytes(f.config.clone(), f.weights.clone(), "tiny", &Device::flex()).unwrap();
+    let img = |w: usize, h: usize, c: usize| ImageU8 { width: w, height: h, channels: c, data: vec![128; w * h * c] };
+    let e = m.detect(&img(60_000, 1, 3)).unwrap_err().to_string();
+    assert!(e.contains("too elongated"), "{e}");
+    let e = m.detect(&img(0, 0, 3)).unwrap_err().to_string();
+    assert!(e.contains("non-empty"), "{e}");
+    let e = m.detect(&img(8, 8, 1)).unwrap_err().to_string();
+    assert!(e.contains("3-channel"), "{e}");
+    let mut short = img(8, 8, 3);
+    short.data.truncate(10);
+    let e = m.detect(&short).unwrap_err().to_string();
+    assert!(e.contains("bytes"), "{e}");
+    // a 1x1 image is tiny, not wrong
+    m.detect(&img(1, 1, 3)).expect("a 1x1 image");
+}

@@ -117,6 +117,17 @@ pub const RCNN_STDS: [f32; 4] = [0.1, 0.1, 0.2, 0.2];
 /// The coder's `wh_ratio_clip` (16 / 1000): |dw|, |dh| at most |log(16/1000)|.
 pub const WH_RATIO_CLIP: f64 = 16.0 / 1000.0;
 
+/// Bounds on what a config (an untrusted file) may ask for: every map and weight is allocated
+/// from these numbers. The release's model: base 64, FPN 256, FC 1024, 3 classes, 4 anchors,
+/// (1333, 800), 1000 proposals, 100 detections.
+const MAX_BASE_CHANNELS: usize = 256;
+const MAX_FPN_CHANNELS: usize = 1024;
+const MAX_FC_CHANNELS: usize = 4096;
+const MAX_CLASSES: usize = 1000;
+const MAX_ANCHORS: usize = 64;
+const MAX_RESIZE_SIDE: usize = 4096;
+const MAX_BOXES: usize = 100_000;
+
 impl FasterRcnnConfig {
     /// The HybridLateCascadeFusion release (`src/model_configs/faster_rcnn.py`): ResNet-101-FPN,
     /// 4 anchors per location (ratios 0.5, 1, 2, 3, scale 4), 3 classes, soft-NMS 0.7.
@@ -192,6 +203,37 @@ impl FasterRcnnConfig {
                 return Err(format!("{k} must be positive"));
             }
         }
+        let bounds = [
+            ("base_channels", self.base_channels, MAX_BASE_CHANNELS),
+            ("fpn_channels", self.fpn_channels, MAX_FPN_CHANNELS),
+            ("fc_channels", self.fc_channels, MAX_FC_CHANNELS),
+            ("num_classes", self.num_classes, MAX_CLASSES),
+            ("anchors per location", self.num_anchors(), MAX_ANCHORS),
+            ("resize_scale", self.resize_scale[0].max(self.resize_scale[1]), MAX_RESIZE_SIDE),
+            ("rpn.nms_pre", self.rpn.nms_pre, MAX_BOXES),
+            ("rpn.max_per_img", self.rpn.max_per_img, MAX_BOXES),
+            ("rcnn.max_per_img", self.rcnn.max_per_img, MAX_BOXES),
+        ];
+        for (k, v, max) in bounds {
+            if v > max {
+                return Err(format!("{k} is {v}: at most {max} is accepted"));
+            }
+        }
+        if self.anchor_strides.iter().any(|&s| s == 0 || s > 1024) {
+            return Err(format!("anchor_strides {:?}: each in 1..=1024", self.anchor_strides));
+        }
+        let finite = |v: f32| v.is_finite();
+        if !self.anchor_ratios.iter().chain(&self.anchor_scales).all(|&v| finite(v) && v > 0.0) {
+            return Err(format!("anchor_ratios {:?} and anchor_scales {:?} must be positive", self.anchor_ratios, self.anchor_scales));
+        }
+        for (what, n) in [("rpn.nms", &self.rpn.nms), ("rcnn.nms", &self.rcnn.nms)] {
+            if !(finite(n.iou_threshold) && finite(n.sigma) && n.sigma > 0.0 && finite(n.min_score)) {
+                return Err(format!("{what}: iou_threshold, sigma (> 0) and min_score must be finite numbers"));
+            }
+        }
+        if !finite(self.rcnn.score_thr) || !finite(self.rpn.min_bbox_size) {
+            return Err("rcnn.score_thr and rpn.min_bbox_size must be finite".into());
+        }
         if self.classes.len() != self.num_classes {
             return Err(format!("classes names {} labels, num_classes is {}", self.classes.len(), self.num_classes));
         }
@@ -213,5 +255,30 @@ impl FasterRcnnConfig {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_layouts_are_valid_and_oversized_ones_are_refused() {
+        FasterRcnnConfig::release().validate().unwrap();
+        FasterRcnnConfig::stock_3class().validate().unwrap();
+        let mut c = FasterRcnnConfig::release();
+        c.base_channels = 1 << 20;
+        assert!(c.validate().unwrap_err().contains("base_channels"));
+        let mut c = FasterRcnnConfig::release();
+        c.resize_scale = [100_000, 800];
+        assert!(c.validate().unwrap_err().contains("resize_scale"));
+        let mut c = FasterRcnnConfig::release();
+        c.anchor_ratios = vec![f32::NAN];
+        assert!(c.validate().unwrap_err().contains("anchor_ratios"));
+        let mut c = FasterRcnnConfig::release();
+        c.classes.pop();
+        assert!(c.validate().unwrap_err().contains("classes"));
+        let bad: Result<FasterRcnnConfig, _> = serde_json::from_str(r#"{"depth": 101, "base_channel": 8}"#);
+        assert!(bad.is_err(), "unknown keys are refused");
     }
 }

@@ -189,6 +189,16 @@ impl FasterRcnn {
                 img.width, img.height, img.channels
             )));
         }
+        if img.data.len() != img.width * img.height * 3 {
+            return Err(Error::Config(format!("image of {}x{} with {} bytes", img.width, img.height, img.data.len())));
+        }
+        let ((nw, nh), _) = preprocess::rescale_size(img.width, img.height, self.config.resize_scale);
+        if nw == 0 || nh == 0 {
+            return Err(Error::Config(format!(
+                "a {}x{} image resizes to {nw}x{nh} at scale {:?}: too elongated",
+                img.width, img.height, self.config.resize_scale
+            )));
+        }
         let (_, input) = preprocess::prepare(img, self.config.resize_scale);
         Ok(self.run(&input, false)?.0)
     }
