@@ -66,21 +66,26 @@ pub struct FusionInputs {
 impl FusionInputs {
     /// The effective configuration: the defaults, then --config, then --paper, then --set.
     pub fn config(&self) -> Result<FusionConfig> {
-        let mut cfg = match &self.config {
-            Some(p) => FusionConfig::from_file(p)?,
-            None => FusionConfig::default(),
-        };
-        if self.paper {
-            // The release's behaviour where hlcf's defaults differ from it.
-            let paper = FusionConfig::paper();
-            cfg.matching.unmatched = paper.matching.unmatched;
-            cfg.recovery.clamp_projection = paper.recovery.clamp_projection;
-        }
-        for s in &self.set {
-            cfg.set(s)?;
-        }
-        Ok(cfg)
+        fusion_config(self.config.as_deref(), self.paper, &self.set)
     }
+}
+
+/// The defaults, then the TOML file, then the paper's rules, then the `--set` overrides.
+pub(crate) fn fusion_config(file: Option<&Path>, paper: bool, set: &[String]) -> Result<FusionConfig> {
+    let mut cfg = match file {
+        Some(p) => FusionConfig::from_file(p)?,
+        None => FusionConfig::default(),
+    };
+    if paper {
+        // The release's behaviour where hlcf's defaults differ from it.
+        let paper = FusionConfig::paper();
+        cfg.matching.unmatched = paper.matching.unmatched;
+        cfg.recovery.clamp_projection = paper.recovery.clamp_projection;
+    }
+    for s in set {
+        cfg.set(s)?;
+    }
+    Ok(cfg)
 }
 
 #[derive(clap::Args)]
@@ -124,7 +129,7 @@ pub struct Args {
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum BboxOut {
+pub(crate) enum BboxOut {
     Projected,
     Input,
     Rgb,
@@ -187,69 +192,125 @@ pub(crate) fn size_from_focal(calib: &Calib) -> Option<ImageSize> {
     SIZE_BY_FOCAL.iter().find(|(ff, _, _)| (f - ff).abs() < 1e-3).map(|&(_, w, h)| ImageSize::new(w, h))
 }
 
-struct Loaded {
-    calib: Calib,
-    left_size: ImageSize,
-    right_size: Option<ImageSize>,
-    size_from_focal: bool,
-    objects: Vec<Object>,
-    /// Per 3D detection: its object's index.
-    det_obj: Vec<usize>,
-    lidar: Vec<Det3d>,
-    left: Option<Vec<Det2d>>,
-    right: Option<Vec<Det2d>>,
-    points: Option<Vec<[f32; 4]>>,
-    lidar_missing: bool,
+/// One frame's detections from the two branches: read from the input files (`hlcf fuse`), or
+/// the networks' own outputs (`hlcf detect`). `None`: the input has nothing for the frame.
+pub(crate) struct BranchDets {
+    pub lidar: LidarFrame,
+    pub left: Option<Vec<Det2d>>,
+    pub right: Option<Vec<Det2d>>,
 }
 
-struct Ctx<'a> {
-    root: &'a KittiRoot,
-    args: &'a Args,
-    cfg: &'a FusionConfig,
-    left: &'a Rgb,
-    right: Option<&'a Rgb>,
-    model: Option<&'a fusion::score_model::ScoreModel>,
+/// The branches' detections of frame `id` from the input files.
+fn read_branches(args: &Args, left: &Rgb, right: Option<&Rgb>, id: &str, calib: &Calib) -> Result<BranchDets> {
+    Ok(BranchDets {
+        lidar: read_lidar(&args.inputs.lidar, id, calib)?,
+        left: left.frame(id)?,
+        right: match right {
+            Some(r) => r.frame(id)?,
+            None => None,
+        },
+    })
 }
 
-fn load(ctx: &Ctx, id: &str) -> Result<Loaded> {
-    let root = ctx.root;
-    let calib_path = root.path("calib", id, "txt");
-    let calib = root.calib(id)?;
-    let img2 = root.path("image_2", id, "png");
-    let (left_size, from_focal) = if img2.exists() {
-        (root.left_size(id)?, false)
-    } else {
-        let s = size_from_focal(&calib).ok_or_else(|| {
-            anyhow::anyhow!(
-                "{}: no {} and P2's focal length {} is not one of KITTI's (721.5377, 707.0493, 718.3351, 718.856): cannot tell the image size",
-                calib_path.display(),
-                img2.display(),
-                calib.p_of(View::Left)[(0, 0)]
-            )
-        })?;
-        (s, true)
-    };
-    let right_size = root.right_size(id)?;
+/// What the fusion of one frame found besides its objects.
+pub(crate) struct FrameReport {
+    pub stats: FrameStats,
+    /// image_2 was absent: the size came from P2's focal length.
+    pub size_from_focal: bool,
+}
 
-    let LidarFrame { objects, lidar, det_obj, missing: lidar_missing } = read_lidar(&ctx.args.inputs.lidar, id, &calib)?;
-    let left = ctx.left.frame(id)?;
-    let right = match ctx.right {
-        Some(r) => r.frame(id)?,
-        None => None,
-    };
-    let velo = root.path("velodyne", id, "bin");
-    let model_points = ctx.model.is_some_and(|m| m.uses_points());
-    if model_points && !velo.exists() {
-        bail!("{}: missing, and the score model counts the points inside the boxes", velo.display());
+/// The fusion of single frames: one configuration, point ops and localizer for all of them.
+pub(crate) struct Fuser<'a> {
+    pub root: &'a KittiRoot,
+    pub cfg: &'a FusionConfig,
+    pub model: Option<&'a fusion::score_model::ScoreModel>,
+    pub ops: &'a dyn fusion::point_ops::PointOps,
+    pub loc: &'a dyn Localizer,
+    pub bbox: BboxOut,
+    /// Whether there is a right-image input at all (a frame without right detections then
+    /// still counts the view).
+    pub right_input: bool,
+}
+
+impl Fuser<'_> {
+    /// The frame's calibration and image sizes, then (with `dets`) its fused objects.
+    pub(crate) fn fuse(&self, id: &str, dets: impl FnOnce(&Calib) -> Result<BranchDets>) -> Result<(Vec<Object>, FrameReport)> {
+        let root = self.root;
+        let calib_path = root.path("calib", id, "txt");
+        let calib = root.calib(id)?;
+        let img2 = root.path("image_2", id, "png");
+        let (left_size, size_from_focal) = if img2.exists() {
+            (root.left_size(id)?, false)
+        } else {
+            let s = size_from_focal(&calib).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{}: no {} and P2's focal length {} is not one of KITTI's (721.5377, 707.0493, 718.3351, 718.856): cannot tell the image size",
+                    calib_path.display(),
+                    img2.display(),
+                    calib.p_of(View::Left)[(0, 0)]
+                )
+            })?;
+            (s, true)
+        };
+        let right_size = root.right_size(id)?;
+        let BranchDets { lidar: LidarFrame { objects, lidar, det_obj, .. }, left, right } = dets(&calib)?;
+        let velo = root.path("velodyne", id, "bin");
+        let model_points = self.model.is_some_and(|m| m.uses_points());
+        if model_points && !velo.exists() {
+            bail!("{}: missing, and the score model counts the points inside the boxes", velo.display());
+        }
+        let points = if (self.cfg.modules.recovery && self.right_input || model_points) && velo.exists() {
+            let p = root.points(id)?;
+            let p = kitti::range_filter(&p, &kitti::POINT_CLOUD_RANGE);
+            Some(kitti::fov_filter(&p, &calib, left_size))
+        } else {
+            None
+        };
+        let input = FrameInput {
+            calib: &calib,
+            left_size,
+            right_size,
+            lidar: &lidar,
+            left: left.as_deref().unwrap_or(&[]),
+            // A right input without this frame: no right detections (matching in image_3
+            // still counts the view; recovery finds nothing to pair).
+            right: self.right_input.then(|| right.as_deref().unwrap_or(&[])),
+            points: points.as_deref(),
+        };
+        let out = match self.model {
+            Some(m) => fuse_frame_scored(&input, self.cfg, m, self.ops, self.loc),
+            None => fuse_frame(&input, self.cfg, self.ops, self.loc),
+        };
+        if let Some(e) = &out.stats.localizer_error {
+            anyhow::bail!("localizer: {e}");
+        }
+        let objects: Vec<Object> = out
+            .dets
+            .iter()
+            .map(|f| match f.origin {
+                Origin::Lidar { index, left: matched, .. } => {
+                    let mut o = objects[det_obj[index]].clone();
+                    o.kind = f.det.class.name().to_string();
+                    o.score = Some(f.det.score);
+                    let projected = || calib.project_box(View::Left, &f.det.bbox, left_size);
+                    match self.bbox {
+                        BboxOut::Input => {}
+                        BboxOut::Projected => o.bbox = projected().unwrap_or(o.bbox),
+                        BboxOut::Rgb => {
+                            let l = left.as_deref().unwrap_or(&[]);
+                            o.bbox = match matched {
+                                Some(k) => l[k].bbox.clamp(left_size.w(), left_size.h()),
+                                None => projected().unwrap_or(o.bbox),
+                            }
+                        }
+                    }
+                    o
+                }
+                Origin::Recovered => kitti::object_from_det3d(&f.det, &calib, left_size),
+            })
+            .collect();
+        Ok((objects, FrameReport { stats: out.stats, size_from_focal }))
     }
-    let points = if (ctx.cfg.modules.recovery && ctx.right.is_some() || model_points) && velo.exists() {
-        let p = root.points(id)?;
-        let p = kitti::range_filter(&p, &kitti::POINT_CLOUD_RANGE);
-        Some(kitti::fov_filter(&p, &calib, left_size))
-    } else {
-        None
-    };
-    Ok(Loaded { calib, left_size, right_size, size_from_focal: from_focal, objects, det_obj, lidar, left, right, points, lidar_missing })
 }
 
 /// Fill `score_min` / `score_max` of `min_max` score maps from the whole set.
@@ -310,6 +371,11 @@ pub fn read_lidar(dir: &Path, id: &str, calib: &Calib) -> Result<LidarFrame> {
     let path = dir.join(format!("{id}.txt"));
     let missing = !path.exists();
     let objects = if missing { Vec::new() } else { kitti::read_objects(&path, ScoreColumn::Required)? };
+    Ok(lidar_frame(objects, calib, missing))
+}
+
+/// A LiDAR result file's lines as the fusion's input.
+pub(crate) fn lidar_frame(objects: Vec<Object>, calib: &Calib, missing: bool) -> LidarFrame {
     let (mut lidar, mut det_obj) = (Vec::with_capacity(objects.len()), Vec::with_capacity(objects.len()));
     for (k, o) in objects.iter().enumerate() {
         if let Some(d) = o.det3d(calib) {
@@ -317,7 +383,7 @@ pub fn read_lidar(dir: &Path, id: &str, calib: &Calib) -> Result<LidarFrame> {
             det_obj.push(k);
         }
     }
-    Ok(LidarFrame { objects, lidar, det_obj, missing })
+    LidarFrame { objects, lidar, det_obj, missing }
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -359,7 +425,6 @@ pub fn run(args: Args) -> Result<()> {
     for n in &notices {
         eprintln!("notice: {n}");
     }
-    let ctx = Ctx { root: &root, args: &args, cfg: &cfg, left: &left, right: right.as_ref(), model: model.as_ref() };
     // The kernels only run for recovery; don't open a GPU for frames that cannot recover.
     let recovers = args.inputs.rgb_right.is_some() && cfg.modules.recovery;
     let gpu = crate::device::gpu_context(if recovers { args.device } else { crate::device::DeviceChoice::Cpu }, "point kernels")?;
@@ -386,11 +451,26 @@ pub fn run(args: Args) -> Result<()> {
     let (mut miss_lidar, mut miss_left, mut miss_right) = (0usize, 0usize, 0usize);
     let mut size_notice = false;
     let mut recovery_runs: BTreeMap<String, usize> = BTreeMap::new();
+    let fuser = Fuser {
+        root: &root,
+        cfg: &cfg,
+        model: model.as_ref(),
+        ops: ops.as_ref(),
+        loc: loc.as_ref(),
+        bbox: args.bbox,
+        right_input: right.is_some(),
+    };
     for id in &ids {
         pb.inc(1);
         let res = (|| -> Result<FrameStats> {
-            let fr = load(&ctx, id)?;
-            if fr.size_from_focal && !size_notice {
+            let (objects, report) = fuser.fuse(id, |calib| {
+                let d = read_branches(&args, &left, right.as_ref(), id, calib)?;
+                miss_lidar += d.lidar.missing as usize;
+                miss_left += d.left.is_none() as usize;
+                miss_right += (right.is_some() && d.right.is_none()) as usize;
+                Ok(d)
+            })?;
+            if report.size_from_focal && !size_notice {
                 size_notice = true;
                 let n = format!(
                     "no image_2 in {}: image sizes from P2's focal length (KITTI's size per recording day)",
@@ -399,54 +479,8 @@ pub fn run(args: Args) -> Result<()> {
                 pb.suspend(|| eprintln!("notice: {n}"));
                 notices.push(n);
             }
-            miss_lidar += fr.lidar_missing as usize;
-            miss_left += fr.left.is_none() as usize;
-            miss_right += (ctx.right.is_some() && fr.right.is_none()) as usize;
-            let input = FrameInput {
-                calib: &fr.calib,
-                left_size: fr.left_size,
-                right_size: fr.right_size,
-                lidar: &fr.lidar,
-                left: fr.left.as_deref().unwrap_or(&[]),
-                // A right input without this frame: no right detections (matching in image_3
-                // still counts the view; recovery finds nothing to pair).
-                right: ctx.right.map(|_| fr.right.as_deref().unwrap_or(&[])),
-                points: fr.points.as_deref(),
-            };
-            let out = match ctx.model {
-                Some(m) => fuse_frame_scored(&input, &cfg, m, ops.as_ref(), loc.as_ref()),
-                None => fuse_frame(&input, &cfg, ops.as_ref(), loc.as_ref()),
-            };
-            if let Some(e) = &out.stats.localizer_error {
-                anyhow::bail!("localizer: {e}");
-            }
-            let objects: Vec<Object> = out
-                .dets
-                .iter()
-                .map(|f| match f.origin {
-                    Origin::Lidar { index, left, .. } => {
-                        let mut o = fr.objects[fr.det_obj[index]].clone();
-                        o.kind = f.det.class.name().to_string();
-                        o.score = Some(f.det.score);
-                        let projected = || fr.calib.project_box(View::Left, &f.det.bbox, fr.left_size);
-                        match args.bbox {
-                            BboxOut::Input => {}
-                            BboxOut::Projected => o.bbox = projected().unwrap_or(o.bbox),
-                            BboxOut::Rgb => {
-                                let l = fr.left.as_deref().unwrap_or(&[]);
-                                o.bbox = match left {
-                                    Some(k) => l[k].bbox.clamp(fr.left_size.w(), fr.left_size.h()),
-                                    None => projected().unwrap_or(o.bbox),
-                                }
-                            }
-                        }
-                        o
-                    }
-                    Origin::Recovered => kitti::object_from_det3d(&f.det, &fr.calib, fr.left_size),
-                })
-                .collect();
             kitti::write_objects_atomic(&args.out.join(format!("{id}.txt")), &objects)?;
-            Ok(out.stats)
+            Ok(report.stats)
         })();
         match res {
             Ok(st) => {

@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod demo_cmd;
+mod detect_cmd;
 mod device;
 mod eval_cmd;
 mod fuse_cmd;
@@ -33,6 +34,8 @@ enum Command {
     Lidar(lidar_cmd::Args),
     /// The RGB branch alone: Faster R-CNN (mmdet weights) on image_2 / image_3 of a KITTI root.
     Rgb(rgb_cmd::Args),
+    /// Raw sensors to fused boxes: PointPillars, Faster R-CNN on both images, the fusion (work in progress).
+    Detect(detect_cmd::Args),
     /// KITTI evaluation, identical to the official devkit (R11 and R40).
     Eval(eval_cmd::Args),
     /// Fuse any LiDAR detector's 3D boxes with any RGB detector's 2D boxes.
@@ -58,6 +61,7 @@ fn main() {
         Command::Viz(a) => viz::run(a),
         Command::Lidar(a) => lidar_cmd::run(a),
         Command::Rgb(a) => rgb_cmd::run(a),
+        Command::Detect(a) => detect_cmd::run(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Fuse(a) => fuse_cmd::run(a),
         Command::FuseFit(a) => fuse_fit_cmd::run(a),

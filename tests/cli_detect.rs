@@ -1,0 +1,170 @@
+//! `hlcf detect` against the three commands it joins, on the shared frames (or the shipped one)
+//! with the parity checkpoints (tiny PointPillars and Faster R-CNN, random weights: this checks
+//! the plumbing): the same result files as `hlcf lidar`, `hlcf rgb` and `hlcf fuse` one after
+//! the other; shards that merge into the whole; a killed run resumed to the same files; bad
+//! frames reported with the others going on.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const PP: &str = "tests/fixtures/pointpillars";
+const FR: &str = "tests/fixtures/faster_rcnn";
+
+fn hlcf(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_hlcf"));
+    c.current_dir(testdata::repo()).args(args);
+    c
+}
+
+fn run(c: &mut Command) -> Output {
+    let o = c.output().unwrap();
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("panicked"), "{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
+/// A KITTI root and a split of its frames with a point cloud: the shared 14 when present.
+fn frames(tmp: &Path) -> (PathBuf, PathBuf, Vec<String>) {
+    let root = testdata::shared("data/kitti").unwrap_or_else(testdata::sample_root);
+    let mut ids: Vec<String> = std::fs::read_dir(root.join("training/velodyne"))
+        .unwrap()
+        .filter_map(|e| e.ok()?.path().file_stem()?.to_str().map(String::from))
+        .collect();
+    ids.sort();
+    let split = tmp.join("split.txt");
+    std::fs::write(&split, ids.join("\n") + "\n").unwrap();
+    (root, split, ids)
+}
+
+fn detect_args<'a>(root: &'a str, split: &'a str, out: &'a str) -> Vec<String> {
+    let v = [
+        "detect", "--data", root, "--split", split, "--device", "cpu", "--out", out,
+        "--lidar-weights", &format!("{PP}/tiny.pth"), "--lidar-model-config", &format!("{PP}/tiny_config.json"),
+        "--lidar-keys", &format!("{PP}/tiny_keys.tsv"), "--lidar-score-thresholds", "0,0,0",
+        "--rgb-weights", &format!("{FR}/tiny.pth"), "--rgb-model-config", &format!("{FR}/tiny_config.json"),
+        "--rgb-keys", &format!("{FR}/tiny_keys.tsv"),
+    ];
+    v.iter().map(|s| s.to_string()).collect()
+}
+
+/// `<id>.txt` files of a folder, by name.
+fn results(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| {
+            let p = e.ok()?.path();
+            let name = p.file_name()?.to_str()?.to_string();
+            (name.ends_with(".txt") && !name.starts_with('.')).then(|| (name, std::fs::read(&p).unwrap()))
+        })
+        .collect()
+}
+
+#[test]
+fn detect_gives_the_files_of_lidar_rgb_and_fuse() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, split, ids) = frames(d.path());
+    let (r, s) = (root.to_str().unwrap(), split.to_str().unwrap());
+    let seq = d.path().join("seq");
+    let o = run(hlcf(&["lidar", "--data", r, "--split", s, "--device", "cpu", "--score-thresholds", "0,0,0"])
+        .args(["--weights", &format!("{PP}/tiny.pth"), "--model-config", &format!("{PP}/tiny_config.json"), "--keys", &format!("{PP}/tiny_keys.tsv"), "--out"])
+        .arg(seq.join("lidar")));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // frames without image_3 fail that view (the exit status says so); the others are written
+    run(hlcf(&["rgb", "--data", r, "--split", s, "--device", "cpu"])
+        .args(["--weights", &format!("{FR}/tiny.pth"), "--model-config", &format!("{FR}/tiny_config.json"), "--keys", &format!("{FR}/tiny_keys.tsv"), "--out"])
+        .arg(seq.join("rgb")));
+    let o = run(hlcf(&["fuse", "--data", r, "--split", s, "--device", "cpu", "--lidar"])
+        .arg(seq.join("lidar"))
+        .arg("--rgb-left")
+        .arg(seq.join("rgb/image_2"))
+        .arg("--rgb-right")
+        .arg(seq.join("rgb/image_3"))
+        .arg("--out")
+        .arg(seq.join("fused")));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let one = d.path().join("detect");
+    let o = run(hlcf(&[]).args(detect_args(r, s, one.to_str().unwrap())).arg("--keep-branches"));
+    let all_right = ids.iter().all(|id| root.join(format!("training/image_3/{id}.png")).exists());
+    assert_eq!(o.status.success(), all_right, "{}", String::from_utf8_lossy(&o.stderr));
+    let fused = results(&one);
+    assert_eq!(fused.len(), ids.len(), "a result per frame");
+    assert_eq!(fused, results(&seq.join("fused")), "detect and lidar + rgb + fuse give different results");
+    assert_eq!(results(&one.join("branches/lidar")), results(&seq.join("lidar")));
+    assert_eq!(results(&one.join("branches/image_2")), results(&seq.join("rgb/image_2")));
+    assert_eq!(results(&one.join("branches/image_3")), results(&seq.join("rgb/image_3")));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(one.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["detected"], ids.len());
+    for stage in ["lidar", "rgb_left", "fusion", "io"] {
+        assert!(summary["timings"][stage]["mean_ms"].as_f64().is_some(), "{stage}: {summary}");
+    }
+
+    // three shards merge into the whole run
+    let mut merged = BTreeMap::new();
+    for k in 1..=3 {
+        let out = d.path().join(format!("shard{k}"));
+        run(hlcf(&[]).args(detect_args(r, s, out.to_str().unwrap())).args(["--shard", &format!("{k}/3")]));
+        let part = results(&out);
+        assert!(part.keys().all(|name| !merged.contains_key(name)), "shards overlap");
+        merged.extend(part);
+    }
+    assert_eq!(merged, fused, "the shards' results differ from one run's");
+
+    // killed mid-way, then resumed: the same files, and only complete ones at any moment
+    let cut = d.path().join("cut");
+    let mut child = hlcf(&[]).args(detect_args(r, s, cut.to_str().unwrap())).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let t0 = std::time::Instant::now();
+    while results_if_any(&cut) < 2.min(ids.len()) && t0.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    for (name, bytes) in results(&cut) {
+        assert_eq!(Some(&bytes), fused.get(&name), "{name}: a killed run left an incomplete or different file");
+    }
+    run(hlcf(&[]).args(detect_args(r, s, cut.to_str().unwrap())).arg("--resume"));
+    assert_eq!(results(&cut), fused, "the resumed run's results differ from the uninterrupted run's");
+}
+
+fn results_if_any(dir: &Path) -> usize {
+    if dir.is_dir() { results(dir).len() } else { 0 }
+}
+
+/// A corrupt point cloud fails its frame; a missing image_3 and an undecodable image_2 fail
+/// their view (the frame is fused without it); the other frames are written.
+#[test]
+fn bad_frames_are_reported_and_the_others_go_on() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("kitti/training");
+    let sample = testdata::sample_root().join("training");
+    for f in ["calib", "image_2", "image_3", "velodyne"] {
+        std::fs::create_dir_all(root.join(f)).unwrap();
+    }
+    for id in ["000107", "000108", "000109", "000110"] {
+        std::fs::copy(sample.join("calib/000107.txt"), root.join(format!("calib/{id}.txt"))).unwrap();
+        std::fs::copy(sample.join("velodyne/000107.bin"), root.join(format!("velodyne/{id}.bin"))).unwrap();
+        std::fs::copy(sample.join("image_2/000107.png"), root.join(format!("image_2/{id}.png"))).unwrap();
+        std::fs::copy(sample.join("image_3/000107.png"), root.join(format!("image_3/{id}.png"))).unwrap();
+    }
+    // 000108: a point cloud cut mid-point; 000109: no image_3; 000110: image_2 cut after its header
+    let bin = std::fs::read(sample.join("velodyne/000107.bin")).unwrap();
+    std::fs::write(root.join("velodyne/000108.bin"), &bin[..bin.len() - 6]).unwrap();
+    std::fs::remove_file(root.join("image_3/000109.png")).unwrap();
+    let png = std::fs::read(sample.join("image_2/000107.png")).unwrap();
+    std::fs::write(root.join("image_2/000110.png"), &png[..png.len() / 3]).unwrap();
+    let split = d.path().join("split.txt");
+    std::fs::write(&split, "000107\n000108\n000109\n000110\n").unwrap();
+    let out = d.path().join("out");
+    let o = run(hlcf(&[]).args(detect_args(root.to_str().unwrap(), split.to_str().unwrap(), out.to_str().unwrap())));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("frame 000108") && err.contains("velodyne/000108.bin"), "{err}");
+    assert!(err.contains("frame 000109 image_3") && err.contains("image_3/000109.png"), "{err}");
+    assert!(err.contains("frame 000110 image_2") && err.contains("image_2/000110.png"), "{err}");
+    let r = results(&out);
+    assert!(r.contains_key("000107.txt") && r.contains_key("000109.txt") && r.contains_key("000110.txt"), "{:?}", r.keys());
+    assert!(!r.contains_key("000108.txt"));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["failed"].as_array().unwrap().len(), 1, "{summary}");
+    assert_eq!(summary["failed_views"].as_array().unwrap().len(), 2, "{summary}");
+}
