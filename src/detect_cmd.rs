@@ -25,11 +25,9 @@ use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// The networks' weights and settings (`hlcf detect` and `hlcf bench`).
 #[derive(clap::Args)]
-pub struct Args {
-    /// KITTI object root (the folder holding training/, or training/ itself).
-    #[arg(long)]
-    data: PathBuf,
+pub struct NetArgs {
     /// PointPillars weights (mmdet3d .pth or weights_convert's .safetensors).
     #[arg(long)]
     lidar_weights: PathBuf,
@@ -54,22 +52,42 @@ pub struct Args {
     /// Detection Recovery's localizer (Frustum PointNet weights); default: the geometric baseline.
     #[arg(long)]
     localizer: Option<PathBuf>,
-    /// Output folder: <id>.txt fused KITTI results and summary.json.
-    #[arg(long)]
-    out: PathBuf,
-    /// ImageSets file of the frames to run; default: every frame of calib/.
-    #[arg(long)]
-    split: Option<PathBuf>,
-    /// `auto` (the GPU when a working one is found, else the CPU), `gpu` or `cpu`: one device
-    /// for the networks and the point kernels.
-    #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
-    device: crate::device::DeviceChoice,
     /// Fusion configuration (TOML), as `hlcf fuse --config`.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Override a fusion configuration key (repeatable), as `hlcf fuse --set`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
+    /// `auto` (the GPU when a working one is found, else the CPU), `gpu` or `cpu`: one device
+    /// for the networks and the point kernels.
+    #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
+    device: crate::device::DeviceChoice,
+}
+
+impl NetArgs {
+    fn inputs(&self) -> Vec<&Path> {
+        let mut v = vec![self.lidar_weights.as_path(), self.rgb_weights.as_path()];
+        v.extend(self.lidar_model_config.as_deref());
+        v.extend(self.rgb_model_config.as_deref());
+        v.extend(self.localizer.as_deref());
+        v.extend(self.config.as_deref());
+        v
+    }
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// KITTI object root (the folder holding training/, or training/ itself).
+    #[arg(long)]
+    data: PathBuf,
+    #[command(flatten)]
+    nets: NetArgs,
+    /// Output folder: <id>.txt fused KITTI results and summary.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// ImageSets file of the frames to run; default: every frame of calib/.
+    #[arg(long)]
+    split: Option<PathBuf>,
     /// Also write the branches' own files (LiDAR 3D, both 2D views) under <out>/branches/.
     #[arg(long)]
     keep_branches: bool,
@@ -79,6 +97,64 @@ pub struct Args {
     /// Run the K-th of N deterministic shares of the split (K in 1..=N).
     #[arg(long, value_parser = parse_shard)]
     shard: Option<(usize, usize)>,
+}
+
+/// Everything loaded once: the device, the networks, the point ops and the localizer.
+struct Networks {
+    device: burn::tensor::Device,
+    pp: models::PointPillars,
+    range: [f32; 6],
+    lidar_thresholds: [f64; 3],
+    frcnn: FasterRcnn,
+    classes: Vec<Class>,
+    ops: Box<dyn fusion::point_ops::PointOps>,
+    loc: Box<dyn Localizer>,
+}
+
+impl Networks {
+    fn load(a: &NetArgs, choice: crate::device::DeviceChoice) -> Result<Self> {
+        let lidar_thresholds: [f64; 3] = a
+            .lidar_score_thresholds
+            .as_slice()
+            .try_into()
+            .map_err(|_| anyhow::anyhow!("--lidar-score-thresholds takes three values (Pedestrian, Cyclist, Car)"))?;
+        // one GPU context for the networks and the point kernels
+        let gpu = crate::device::gpu_context(choice, "the networks and point kernels")?;
+        let device = crate::device::burn_device_on(gpu.as_ref(), choice)?;
+        let pp_config = match &a.lidar_model_config {
+            Some(p) => models::PointPillarsConfig::from_json_file(p)?,
+            None => models::PointPillarsConfig::kitti_3class(),
+        };
+        let range = pp_config.point_cloud_range;
+        let pp_bytes = crate::device::pointpillars_weights(&a.lidar_weights, a.lidar_keys.as_deref())?;
+        let pp = models::PointPillars::load_bytes(pp_config, pp_bytes, &device)
+            .map_err(|e| crate::panics::with_quiet(e.into()))
+            .with_context(|| format!("loading {}", a.lidar_weights.display()))?;
+        let rgb_config = match &a.rgb_model_config {
+            Some(p) => FasterRcnnConfig::from_json_file(p)?,
+            None => FasterRcnnConfig::release(),
+        };
+        let classes: Vec<Class> = rgb_config
+            .classes
+            .iter()
+            .map(|n| Class::from_name(n).ok_or_else(|| anyhow::anyhow!("rgb model config: class {n:?} is not Car, Pedestrian or Cyclist")))
+            .collect::<Result<_>>()?;
+        let contract = if rgb_config.num_anchors() == 3 {
+            weights_convert::Model::FasterRcnnR101FpnKitti3ClassStock
+        } else {
+            weights_convert::Model::FasterRcnnR101FpnKitti3Class
+        };
+        let rgb_bytes = crate::device::weights_bytes(&a.rgb_weights, contract, a.rgb_keys.as_deref())?;
+        let frcnn = FasterRcnn::load_bytes(rgb_config, rgb_bytes, &a.rgb_weights.display().to_string(), &device)
+            .map_err(|e| crate::panics::with_quiet(e.into()))?;
+        let ops = crate::device::point_ops_on(gpu.as_ref());
+        let loc: Box<dyn Localizer> = match &a.localizer {
+            Some(p) => Box::new(crate::device::frustum_localizer(p, gpu.as_ref(), choice)?),
+            None => Box::new(GeometricBaseline::default()),
+        };
+        eprintln!("networks on {}", if crate::device::is_gpu(&device) { "the GPU (wgpu)" } else { "the CPU" });
+        Ok(Networks { device, pp, range, lidar_thresholds, frcnn, classes, ops, loc })
+    }
 }
 
 fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
@@ -123,46 +199,164 @@ fn rgb_object(d: &models::faster_rcnn::Detection, class: Class) -> Object {
     }
 }
 
-/// Per-stage wall times (ms), for the summary's mean and p95.
+/// Per-stage wall times (ms), for the summary's and the benchmark's mean and p95.
 #[derive(Default)]
-struct Timings(std::collections::BTreeMap<&'static str, Vec<f64>>);
+pub struct Timings(pub std::collections::BTreeMap<&'static str, Vec<f64>>);
 
 impl Timings {
     fn add(&mut self, stage: &'static str, t: Instant) {
-        self.0.entry(stage).or_default().push(t.elapsed().as_secs_f64() * 1e3);
+        self.add_ms(stage, t.elapsed().as_secs_f64() * 1e3);
+    }
+    fn add_ms(&mut self, stage: &'static str, ms: f64) {
+        self.0.entry(stage).or_default().push(ms);
+    }
+    /// (mean, p95) of a stage.
+    fn stats(v: &[f64]) -> (f64, f64) {
+        let mut s = v.to_vec();
+        s.sort_by(|a, b| a.total_cmp(b));
+        let p95 = s[((s.len() as f64 * 0.95).ceil() as usize).clamp(1, s.len()) - 1];
+        (s.iter().sum::<f64>() / s.len() as f64, p95)
     }
     fn json(&self) -> serde_json::Value {
         let mut m = serde_json::Map::new();
         for (k, v) in &self.0 {
-            let mut s = v.clone();
-            s.sort_by(|a, b| a.total_cmp(b));
-            let p95 = s[((s.len() as f64 * 0.95).ceil() as usize).clamp(1, s.len()) - 1];
-            m.insert(k.to_string(), json!({ "mean_ms": s.iter().sum::<f64>() / s.len() as f64, "p95_ms": p95, "n": s.len() }));
+            let (mean, p95) = Self::stats(v);
+            m.insert(k.to_string(), json!({ "mean_ms": mean, "p95_ms": p95, "n": v.len() }));
         }
         serde_json::Value::Object(m)
     }
 }
 
-fn rss_mb() -> Option<f64> {
+/// The networks and the fusion of one run.
+struct Pipeline<'a> {
+    root: &'a KittiRoot,
+    nets: &'a Networks,
+    fuser: crate::fuse_cmd::Fuser<'a>,
+}
+
+/// One frame's outputs: the fused objects and the branches' files' text (`None`: the view's
+/// image was missing or unreadable, reported in `view_errors`).
+struct FrameOut {
+    fused: Vec<Object>,
+    lidar_text: String,
+    views: Vec<Option<String>>,
+    view_errors: Vec<String>,
+}
+
+impl Pipeline<'_> {
+    fn frame(&self, id: &str, times: &mut Timings) -> Result<FrameOut> {
+        let root = self.root;
+        let t = Instant::now();
+        let calib = root.calib(id)?;
+        let size = root.left_size(id)?;
+        let points = root.points(id)?;
+        let images: Vec<Result<ImageU8>> = ["image_2", "image_3"].iter().map(|f| read_rgb(&root.path(f, id, "png"))).collect();
+        times.add("io", t);
+        let t = Instant::now();
+        let fov = kitti::fov_filter(&points, &calib, size);
+        let input = kitti::range_filter(&fov, &self.nets.range);
+        let dets = self.nets.pp.detect(&input).map_err(|e| crate::panics::with_quiet(e.into()))?;
+        let lidar: Vec<Object> = dets
+            .iter()
+            .filter(|d| d.score >= self.nets.lidar_thresholds[d.class.index()])
+            .map(|d| kitti::object_from_det3d(d, &calib, size))
+            .collect();
+        times.add("lidar", t);
+        // a view whose image is missing or unreadable has no detections (as `hlcf rgb` writes no
+        // file for it and `hlcf fuse` then reads none); it is reported
+        let (mut views, mut view_errors) = (Vec::with_capacity(2), Vec::new());
+        let t = Instant::now();
+        for (img, folder) in images.into_iter().zip(["image_2", "image_3"]) {
+            match img.and_then(|img| self.nets.frcnn.detect(&img).map_err(|e| crate::panics::with_quiet(e.into()))) {
+                Ok(d) => {
+                    let objs: Vec<Object> = d.iter().filter_map(|d| self.nets.classes.get(d.label).map(|&c| rgb_object(d, c))).collect();
+                    views.push(Some(kitti::format_objects(&objs)));
+                }
+                Err(e) => {
+                    view_errors.push(format!("{folder}: {e:#}"));
+                    views.push(None);
+                }
+            }
+        }
+        times.add("rgb_both_views", t);
+        // the fusion reads the branches' files' text, as `hlcf fuse` reads the files
+        let lidar_text = kitti::format_objects(&lidar);
+        let named = |b: &str| PathBuf::from(format!("<{b} of frame {id}>"));
+        let t = Instant::now();
+        let (fused, report) = self.fuser.fuse(id, |calib| {
+            let objects = kitti::parse_objects(&lidar_text, &named("lidar"), ScoreColumn::Required)?;
+            let lidar = crate::fuse_cmd::lidar_frame(objects, calib, false);
+            let view = |k: usize, b: &str| -> Result<Option<Vec<Det2d>>> {
+                let Some(text) = &views[k] else { return Ok(None) };
+                let objs = kitti::parse_objects(text, &named(b), ScoreColumn::Required)?;
+                Ok(Some(objs.iter().filter_map(|o| Some(Det2d { bbox: o.bbox, class: o.class()?, score: o.score.unwrap_or(1.0) })).collect()))
+            };
+            Ok(crate::fuse_cmd::BranchDets { lidar, left: view(0, "image_2")?, right: view(1, "image_3")? })
+        })?;
+        let total = t.elapsed().as_secs_f64() * 1e3;
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        let (m, s, r) = (ms(report.times.matching), ms(report.times.semantic), ms(report.times.recovery));
+        times.add_ms("bbox_matching", m);
+        times.add_ms("semantic_fusion", s);
+        times.add_ms("detection_recovery", r);
+        times.add_ms("fusion_other", (total - m - s - r).max(0.0));
+        Ok(FrameOut { fused, lidar_text, views, view_errors })
+    }
+}
+
+/// A `/proc/self/status` field in MB (VmRSS: resident now; VmHWM: the peak so far).
+fn status_mb(field: &str) -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let line = s.lines().find(|l| l.starts_with(field))?;
     Some(line.split_whitespace().nth(1)?.parse::<f64>().ok()? / 1024.0)
 }
 
-pub fn run(args: Args) -> Result<()> {
-    if args.lidar_score_thresholds.len() != 3 {
-        bail!("--lidar-score-thresholds takes three values (Pedestrian, Cyclist, Car)");
+fn rss_mb() -> Option<f64> {
+    status_mb("VmRSS:")
+}
+
+/// Resident memory once the allocator has handed its free pages back (glibc's `malloc_trim`):
+/// what the run still holds, without the transient buffers of the last frame that the
+/// allocator keeps for reuse. Also what a long run wants between frames.
+fn retained_mb() -> Option<f64> {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn malloc_trim(pad: usize) -> i32;
+        }
+        // SAFETY: glibc's malloc_trim takes a byte count and only returns free memory to the OS.
+        unsafe {
+            malloc_trim(0);
+        }
     }
+    rss_mb()
+}
+
+fn peak_mb() -> Option<f64> {
+    status_mb("VmHWM:")
+}
+
+/// The fusion settings and the run's pipeline over `root`.
+fn fuser<'a>(root: &'a KittiRoot, cfg: &'a fusion::config::FusionConfig, nets: &'a Networks) -> crate::fuse_cmd::Fuser<'a> {
+    crate::fuse_cmd::Fuser {
+        root,
+        cfg,
+        model: None,
+        ops: nets.ops.as_ref(),
+        loc: nets.loc.as_ref(),
+        bbox: crate::fuse_cmd::BboxOut::Input,
+        right_input: true,
+    }
+}
+
+pub fn run(args: Args) -> Result<()> {
     let root = KittiRoot::new(&args.data)?;
     let all = match &args.split {
         Some(s) => kitti::read_split(s)?,
         None => root.frame_ids()?,
     };
     let ids = shard_ids(&all, args.shard);
-    let mut inputs = vec![args.lidar_weights.as_path(), args.rgb_weights.as_path()];
-    inputs.extend(args.lidar_model_config.as_deref());
-    inputs.extend(args.rgb_model_config.as_deref());
-    inputs.extend(args.localizer.as_deref());
+    let mut inputs = args.nets.inputs();
     inputs.extend(args.split.as_deref());
     kitti::guard_output_dir(&args.out, Some(&args.data), &inputs).context("--out")?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
@@ -181,52 +375,10 @@ pub fn run(args: Args) -> Result<()> {
             std::fs::create_dir_all(branch_dir(b)).with_context(|| format!("creating {}", branch_dir(b).display()))?;
         }
     }
-    let cfg = crate::fuse_cmd::fusion_config(args.config.as_deref(), false, &args.set)?;
-
-    // One GPU context for the networks and the point kernels.
-    let gpu = crate::device::gpu_context(args.device, "the networks and point kernels")?;
-    let device = crate::device::burn_device_on(gpu.as_ref(), args.device)?;
-    let pp_config = match &args.lidar_model_config {
-        Some(p) => models::PointPillarsConfig::from_json_file(p)?,
-        None => models::PointPillarsConfig::kitti_3class(),
-    };
-    let range = pp_config.point_cloud_range;
-    let pp_bytes = crate::device::pointpillars_weights(&args.lidar_weights, args.lidar_keys.as_deref())?;
-    let pp = models::PointPillars::load_bytes(pp_config, pp_bytes, &device)
-        .map_err(|e| crate::panics::with_quiet(e.into()))
-        .with_context(|| format!("loading {}", args.lidar_weights.display()))?;
-    let rgb_config = match &args.rgb_model_config {
-        Some(p) => FasterRcnnConfig::from_json_file(p)?,
-        None => FasterRcnnConfig::release(),
-    };
-    let classes: Vec<Class> = rgb_config
-        .classes
-        .iter()
-        .map(|n| Class::from_name(n).ok_or_else(|| anyhow::anyhow!("rgb model config: class {n:?} is not Car, Pedestrian or Cyclist")))
-        .collect::<Result<_>>()?;
-    let contract = if rgb_config.num_anchors() == 3 {
-        weights_convert::Model::FasterRcnnR101FpnKitti3ClassStock
-    } else {
-        weights_convert::Model::FasterRcnnR101FpnKitti3Class
-    };
-    let rgb_bytes = crate::device::weights_bytes(&args.rgb_weights, contract, args.rgb_keys.as_deref())?;
-    let frcnn = FasterRcnn::load_bytes(rgb_config, rgb_bytes, &args.rgb_weights.display().to_string(), &device)
-        .map_err(|e| crate::panics::with_quiet(e.into()))?;
-    let ops = crate::device::point_ops_on(gpu.as_ref());
-    let loc: Box<dyn Localizer> = match &args.localizer {
-        Some(p) => Box::new(crate::device::frustum_localizer(p, gpu.as_ref(), args.device)?),
-        None => Box::new(GeometricBaseline::default()),
-    };
-    eprintln!("networks on {}", if crate::device::is_gpu(&device) { "the GPU (wgpu)" } else { "the CPU" });
-    let fuser = crate::fuse_cmd::Fuser {
-        root: &root,
-        cfg: &cfg,
-        model: None,
-        ops: ops.as_ref(),
-        loc: loc.as_ref(),
-        bbox: crate::fuse_cmd::BboxOut::Input,
-        right_input: true,
-    };
+    let cfg = crate::fuse_cmd::fusion_config(args.nets.config.as_deref(), false, &args.nets.set)?;
+    let nets = Networks::load(&args.nets, args.nets.device)?;
+    let device = nets.device.clone();
+    let pipe = Pipeline { root: &root, nets: &nets, fuser: fuser(&root, &cfg, &nets) };
 
     let pb = ProgressBar::new(ids.len() as u64);
     pb.set_style(
@@ -238,7 +390,7 @@ pub fn run(args: Args) -> Result<()> {
     // a view without its image: the frame is fused without its detections, and reported
     let mut failed_views: Vec<serde_json::Value> = Vec::new();
     let mut times = Timings::default();
-    let mut rss_after_10 = None;
+    let (mut rss_every_10, mut peak_every_10): (Vec<Option<f64>>, Vec<Option<f64>>) = (Vec::new(), Vec::new());
     for id in &ids {
         pb.inc(1);
         let result = args.out.join(format!("{id}.txt"));
@@ -248,45 +400,11 @@ pub fn run(args: Args) -> Result<()> {
         }
         let mut view_errors: Vec<String> = Vec::new();
         let res = (|| -> Result<()> {
-            let t = Instant::now();
-            let calib = root.calib(id)?;
-            let size = root.left_size(id)?;
-            let points = root.points(id)?;
-            times.add("io", t);
-            let t = Instant::now();
-            let fov = kitti::fov_filter(&points, &calib, size);
-            let input = kitti::range_filter(&fov, &range);
-            let dets = pp.detect(&input).map_err(|e| crate::panics::with_quiet(e.into()))?;
-            let lidar: Vec<Object> = dets
-                .iter()
-                .filter(|d| d.score >= args.lidar_score_thresholds[d.class.index()])
-                .map(|d| kitti::object_from_det3d(d, &calib, size))
-                .collect();
-            times.add("lidar", t);
-            // a view whose image is missing or unreadable has no detections (as `hlcf rgb` writes
-            // no file for it and `hlcf fuse` then reads none); it is reported
-            let mut views: Vec<Option<String>> = Vec::with_capacity(2);
-            for (folder, stage) in [("image_2", "rgb_left"), ("image_3", "rgb_right")] {
-                let t = Instant::now();
-                let d = read_rgb(&root.path(folder, id, "png"))
-                    .and_then(|img| frcnn.detect(&img).map_err(|e| crate::panics::with_quiet(e.into())));
-                match d {
-                    Ok(d) => {
-                        let objs: Vec<Object> = d.iter().filter_map(|d| classes.get(d.label).map(|&c| rgb_object(d, c))).collect();
-                        views.push(Some(kitti::format_objects(&objs)));
-                        times.add(stage, t);
-                    }
-                    Err(e) => {
-                        view_errors.push(format!("{folder}: {e:#}"));
-                        views.push(None);
-                    }
-                }
-            }
-            // the branches' files, as the separate commands write and `hlcf fuse` reads them
-            let lidar_text = kitti::format_objects(&lidar);
+            let f = pipe.frame(id, &mut times)?;
+            view_errors = f.view_errors;
             if args.keep_branches {
-                kitti::write_atomic(&branch_dir("lidar").join(format!("{id}.txt")), lidar_text.as_bytes())?;
-                for (b, text) in ["image_2", "image_3"].iter().zip(&views) {
+                kitti::write_atomic(&branch_dir("lidar").join(format!("{id}.txt")), f.lidar_text.as_bytes())?;
+                for (b, text) in ["image_2", "image_3"].iter().zip(&f.views) {
                     let p = branch_dir(b).join(format!("{id}.txt"));
                     match text {
                         Some(text) => kitti::write_atomic(&p, text.as_bytes())?,
@@ -296,20 +414,9 @@ pub fn run(args: Args) -> Result<()> {
                     }
                 }
             }
-            let named = |b: &str| args.out.join("branches").join(b).join(format!("{id}.txt"));
             let t = Instant::now();
-            let (objects, _) = fuser.fuse(id, |calib| {
-                let objects = kitti::parse_objects(&lidar_text, &named("lidar"), ScoreColumn::Required)?;
-                let lidar = crate::fuse_cmd::lidar_frame(objects, calib, false);
-                let view = |k: usize, b: &str| -> Result<Option<Vec<Det2d>>> {
-                    let Some(text) = &views[k] else { return Ok(None) };
-                    let objs = kitti::parse_objects(text, &named(b), ScoreColumn::Required)?;
-                    Ok(Some(objs.iter().filter_map(|o| Some(Det2d { bbox: o.bbox, class: o.class()?, score: o.score.unwrap_or(1.0) })).collect()))
-                };
-                Ok(crate::fuse_cmd::BranchDets { lidar, left: view(0, "image_2")?, right: view(1, "image_3")? })
-            })?;
-            times.add("fusion", t);
-            kitti::write_objects_atomic(&result, &objects)?;
+            kitti::write_objects_atomic(&result, &f.fused)?;
+            times.add("write", t);
             Ok(())
         })();
         for e in &view_errors {
@@ -319,8 +426,9 @@ pub fn run(args: Args) -> Result<()> {
         match res {
             Ok(()) => {
                 done += 1;
-                if done == 10 {
-                    rss_after_10 = rss_mb();
+                if done % 10 == 0 {
+                    rss_every_10.push(retained_mb());
+                    peak_every_10.push(peak_mb());
                 }
             }
             Err(e) => {
@@ -341,9 +449,17 @@ pub fn run(args: Args) -> Result<()> {
         "failed": failed,
         "failed_views": failed_views,
         "timings": times.json(),
-        "rss_mb": { "after_10_frames": rss_after_10, "at_end": rss_mb() },
+        "rss_mb": {
+            "after_10_frames": rss_every_10.first().copied().flatten(),
+            "after_100_frames": rss_every_10.get(9).copied().flatten(),
+            "every_10_frames": rss_every_10,
+            "at_end": rss_mb(),
+            "peak_after_10_frames": peak_every_10.first().copied().flatten(),
+            "peak_after_100_frames": peak_every_10.get(9).copied().flatten(),
+            "peak_every_10_frames": peak_every_10,
+        },
         "device": if crate::device::is_gpu(&device) { "gpu" } else { "cpu" },
-        "localizer": args.localizer.as_ref().map_or("geometric_baseline".to_string(), |p| format!("frustum_pointnet:{}", p.display())),
+        "localizer": args.nets.localizer.as_ref().map_or("geometric_baseline".to_string(), |p| format!("frustum_pointnet:{}", p.display())),
         "config": cfg.to_toml_string(),
     });
     let summary_path = args.out.join("summary.json");
@@ -357,6 +473,92 @@ pub fn run(args: Args) -> Result<()> {
     );
     if !failed.is_empty() || !failed_views.is_empty() {
         bail!("{} frames and {} views failed (listed above and in {})", failed.len(), failed_views.len(), summary_path.display());
+    }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// KITTI object root.
+    #[arg(long)]
+    data: PathBuf,
+    #[command(flatten)]
+    nets: NetArgs,
+    /// ImageSets file of the frames to cycle through; default: every frame of calib/.
+    #[arg(long)]
+    split: Option<PathBuf>,
+    /// Timed frames (cycling through the split), after one warm-up frame.
+    #[arg(long, default_value_t = 20)]
+    frames: usize,
+    /// Also write the table as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// The paper's speed table rows: (stage key, what it is).
+const STAGES: [(&str, &str); 7] = [
+    ("io", "I/O (calib, points, both PNGs)"),
+    ("lidar", "voxelization + PointPillars"),
+    ("rgb_both_views", "Faster R-CNN x2 (image_2, image_3)"),
+    ("bbox_matching", "Bbox Matching"),
+    ("detection_recovery", "Detection Recovery"),
+    ("semantic_fusion", "Semantic Fusion"),
+    ("fusion_other", "fusion: the rest (inputs, outputs)"),
+];
+
+/// `hlcf bench`: the whole pipeline on real frames, per stage mean and p95, and frames/s,
+/// warm-up excluded. Nothing is written but `--json`.
+pub fn bench(args: BenchArgs) -> Result<()> {
+    if args.frames == 0 {
+        bail!("--frames must be at least 1");
+    }
+    let root = KittiRoot::new(&args.data)?;
+    let ids = match &args.split {
+        Some(s) => kitti::read_split(s)?,
+        None => root.frame_ids()?,
+    };
+    if ids.is_empty() {
+        bail!("no frames to run");
+    }
+    if let Some(j) = &args.json {
+        kitti::guard_output_file(j, Some(&args.data), &args.nets.inputs()).context("--json")?;
+    }
+    let cfg = crate::fuse_cmd::fusion_config(args.nets.config.as_deref(), false, &args.nets.set)?;
+    let nets = Networks::load(&args.nets, args.nets.device)?;
+    let pipe = Pipeline { root: &root, nets: &nets, fuser: fuser(&root, &cfg, &nets) };
+    let t = Instant::now();
+    let warm = pipe.frame(&ids[0], &mut Timings::default()).with_context(|| format!("warm-up frame {}", ids[0]))?;
+    eprintln!("warm-up frame {}: {:.0} ms", ids[0], t.elapsed().as_secs_f64() * 1e3);
+    drop(warm);
+    let mut times = Timings::default();
+    let mut missing_views = 0usize;
+    let t0 = Instant::now();
+    for k in 0..args.frames {
+        let id = &ids[k % ids.len()];
+        let f = pipe.frame(id, &mut times).with_context(|| format!("frame {id}"))?;
+        missing_views += f.view_errors.len();
+    }
+    let total = t0.elapsed().as_secs_f64();
+    let fps = args.frames as f64 / total;
+    let device = if crate::device::is_gpu(&nets.device) { "GPU (wgpu)" } else { "CPU" };
+    println!("hlcf bench: {} frames on the {device} (warm-up excluded), {fps:.2} frames/s", args.frames);
+    println!("| stage | mean ms | p95 ms |");
+    println!("| --- | --- | --- |");
+    let mut rows = serde_json::Map::new();
+    for (key, what) in STAGES {
+        if let Some(v) = times.0.get(key) {
+            let (mean, p95) = Timings::stats(v);
+            println!("| {what} | {mean:.1} | {p95:.1} |");
+            rows.insert(key.to_string(), json!({ "what": what, "mean_ms": mean, "p95_ms": p95, "n": v.len() }));
+        }
+    }
+    println!("| whole pipeline | {:.1} | |", 1e3 / fps);
+    if missing_views > 0 {
+        println!("note: {missing_views} views had no image (their Faster R-CNN time is not in the table)");
+    }
+    if let Some(j) = &args.json {
+        let v = json!({ "device": device, "frames": args.frames, "frames_per_s": fps, "stages": rows, "views_without_image": missing_views });
+        kitti::write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
     }
     Ok(())
 }

@@ -22,7 +22,7 @@
 use anyhow::{bail, Context, Result};
 use fusion::config::{FusionConfig, ScoreMap};
 use fusion::localizer::{GeometricBaseline, Localizer};
-use fusion::pipeline::{fuse_frame, fuse_frame_scored, FrameInput, FrameStats, Origin};
+use fusion::pipeline::{FrameInput, FrameStats, Origin};
 use geometry::{Calib, Det2d, Det3d, ImageSize, View};
 use indicatif::{ProgressBar, ProgressStyle};
 use kitti::{KittiRoot, Object, ScoreColumn};
@@ -217,6 +217,8 @@ pub(crate) struct FrameReport {
     pub stats: FrameStats,
     /// image_2 was absent: the size came from P2's focal length.
     pub size_from_focal: bool,
+    /// Each module's wall time.
+    pub times: fusion::pipeline::StageTimes,
 }
 
 /// The fusion of single frames: one configuration, point ops and localizer for all of them.
@@ -277,10 +279,7 @@ impl Fuser<'_> {
             right: self.right_input.then(|| right.as_deref().unwrap_or(&[])),
             points: points.as_deref(),
         };
-        let out = match self.model {
-            Some(m) => fuse_frame_scored(&input, self.cfg, m, self.ops, self.loc),
-            None => fuse_frame(&input, self.cfg, self.ops, self.loc),
-        };
+        let (out, times) = fusion::pipeline::fuse_frame_timed(&input, self.cfg, self.model, self.ops, self.loc);
         if let Some(e) = &out.stats.localizer_error {
             anyhow::bail!("localizer: {e}");
         }
@@ -309,7 +308,7 @@ impl Fuser<'_> {
                 Origin::Recovered => kitti::object_from_det3d(&f.det, &calib, left_size),
             })
             .collect();
-        Ok((objects, FrameReport { stats: out.stats, size_from_focal }))
+        Ok((objects, FrameReport { stats: out.stats, size_from_focal, times }))
     }
 }
 

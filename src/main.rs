@@ -36,6 +36,8 @@ enum Command {
     Rgb(rgb_cmd::Args),
     /// Raw sensors to fused boxes: PointPillars, Faster R-CNN on both images, the fusion (work in progress).
     Detect(detect_cmd::Args),
+    /// The paper's speed table: the whole pipeline on real frames, per stage and frames/s.
+    Bench(detect_cmd::BenchArgs),
     /// KITTI evaluation, identical to the official devkit (R11 and R40).
     Eval(eval_cmd::Args),
     /// Fuse any LiDAR detector's 3D boxes with any RGB detector's 2D boxes.
@@ -62,6 +64,7 @@ fn main() {
         Command::Lidar(a) => lidar_cmd::run(a),
         Command::Rgb(a) => rgb_cmd::run(a),
         Command::Detect(a) => detect_cmd::run(a),
+        Command::Bench(a) => detect_cmd::bench(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Fuse(a) => fuse_cmd::run(a),
         Command::FuseFit(a) => fuse_fit_cmd::run(a),

@@ -95,7 +95,7 @@ fn detect_gives_the_files_of_lidar_rgb_and_fuse() {
     assert_eq!(results(&one.join("branches/image_3")), results(&seq.join("rgb/image_3")));
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(one.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["detected"], ids.len());
-    for stage in ["lidar", "rgb_left", "fusion", "io"] {
+    for stage in ["io", "lidar", "rgb_both_views", "bbox_matching", "detection_recovery", "semantic_fusion", "write"] {
         assert!(summary["timings"][stage]["mean_ms"].as_f64().is_some(), "{stage}: {summary}");
     }
 
@@ -167,4 +167,69 @@ fn bad_frames_are_reported_and_the_others_go_on() {
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["failed"].as_array().unwrap().len(), 1, "{summary}");
     assert_eq!(summary["failed_views"].as_array().unwrap().len(), 2, "{summary}");
+}
+
+/// Resident memory stays flat over a run: after 100 frames (the shared frames repeated, as
+/// links under new ids) within 5% of after 10, as summary.json reports it.
+#[test]
+fn memory_stays_flat_over_100_frames() {
+    let d = tempfile::tempdir().unwrap();
+    let (src, _, ids) = frames(d.path());
+    let root = d.path().join("kitti/training");
+    for f in ["calib", "velodyne", "image_2", "image_3"] {
+        std::fs::create_dir_all(root.join(f)).unwrap();
+    }
+    let mut split = String::new();
+    for k in 0..100 {
+        let (from, to) = (&ids[k % ids.len()], format!("{k:06}"));
+        for (f, ext) in [("calib", "txt"), ("velodyne", "bin"), ("image_2", "png"), ("image_3", "png")] {
+            let s = src.join(format!("training/{f}/{from}.{ext}"));
+            if s.exists() {
+                std::os::unix::fs::symlink(&s, root.join(format!("{f}/{to}.{ext}"))).unwrap();
+            }
+        }
+        split += &format!("{to}\n");
+    }
+    let split_path = d.path().join("split.txt");
+    std::fs::write(&split_path, split).unwrap();
+    let out = d.path().join("out");
+    run(hlcf(&[]).args(detect_args(root.to_str().unwrap(), split_path.to_str().unwrap(), out.to_str().unwrap())));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["detected"], 100, "{summary}");
+    let (a, b) = (summary["rss_mb"]["after_10_frames"].as_f64().unwrap(), summary["rss_mb"]["after_100_frames"].as_f64().unwrap());
+    eprintln!("resident memory after 10 frames {a:.1} MB, after 100 {b:.1} MB");
+    assert!((b - a).abs() <= 0.05 * a, "resident memory grew from {a:.1} MB after 10 frames to {b:.1} MB after 100");
+}
+
+/// `hlcf bench` on the shipped frame, on the CPU and on the default device (wgpu in CI): the
+/// paper's stages with mean and p95, frames/s, and the JSON.
+#[test]
+fn bench_prints_the_speed_table() {
+    let d = tempfile::tempdir().unwrap();
+    for (device, name) in [(Some("cpu"), "cpu"), (None, "default")] {
+        let json = d.path().join(format!("{name}.json"));
+        let mut args = detect_args("data/sample", "data/sample/ImageSets/sample.txt", "unused");
+        args[0] = "bench".into();
+        // bench has no --out; drop it and pick the device
+        let at = args.iter().position(|a| a == "--out").unwrap();
+        args.drain(at..at + 2);
+        let dev = args.iter().position(|a| a == "--device").unwrap();
+        args.drain(dev..dev + 2);
+        let mut c = hlcf(&[]);
+        c.args(&args).args(["--frames", "3", "--json"]).arg(&json);
+        if let Some(dv) = device {
+            c.args(["--device", dv]);
+        }
+        let o = run(&mut c);
+        let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(o.status.success(), "{err}");
+        for row in ["voxelization + PointPillars", "Faster R-CNN x2", "Bbox Matching", "Detection Recovery", "Semantic Fusion", "I/O", "frames/s"] {
+            assert!(out.contains(row), "{name}: no {row:?} in\n{out}");
+        }
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        assert!(v["frames_per_s"].as_f64().unwrap() > 0.0);
+        if device.is_none() && testdata::in_ci() {
+            assert_eq!(v["device"], "GPU (wgpu)", "CI must run the pipeline on lavapipe: {err}");
+        }
+    }
 }

@@ -127,6 +127,17 @@ impl std::ops::AddAssign<&FrameStats> for FrameStats {
     }
 }
 
+/// Wall time of each module on one frame (`hlcf detect` and `hlcf bench` report them).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StageTimes {
+    /// Bbox Matching: projections and the assignment in each view.
+    pub matching: std::time::Duration,
+    /// Semantic Fusion of the matched boxes' labels and scores.
+    pub semantic: std::time::Duration,
+    /// Detection Recovery: stereo pairing, frustums, the localizer, verification.
+    pub recovery: std::time::Duration,
+}
+
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct FrameOutput {
     pub dets: Vec<FusedDet>,
@@ -166,6 +177,23 @@ pub fn fuse_frame(input: &FrameInput, cfg: &FusionConfig, ops: &dyn PointOps, lo
     fuse_frame_with(input, cfg, Some((ops, loc)), None, Evidence::None).0
 }
 
+/// [`fuse_frame`] (or [`fuse_frame_scored`] with a model), with each module's wall time.
+pub fn fuse_frame_timed(
+    input: &FrameInput,
+    cfg: &FusionConfig,
+    model: Option<&ScoreModel>,
+    ops: &dyn PointOps,
+    loc: &dyn Localizer,
+) -> (FrameOutput, StageTimes) {
+    let ev = match model {
+        Some(m) if m.uses_points() => Evidence::WithPoints(ops),
+        Some(_) => Evidence::Plain,
+        None => Evidence::None,
+    };
+    let (out, _, times) = fuse_frame_with(input, cfg, Some((ops, loc)), model, ev);
+    (out, times)
+}
+
 /// Bbox Matching + Semantic Fusion only (Detection Recovery off whatever the configuration says):
 /// what the benchmark times.
 pub fn match_and_fuse(input: &FrameInput, cfg: &FusionConfig) -> FrameOutput {
@@ -194,7 +222,7 @@ pub fn lidar_evidence(input: &FrameInput, cfg: &FusionConfig, points: Option<&dy
         Some(ops) => Evidence::WithPoints(ops),
         None => Evidence::Plain,
     };
-    let (out, ev) = fuse_frame_with(input, cfg, None, None, ev);
+    let (out, ev, _) = fuse_frame_with(input, cfg, None, None, ev);
     out.dets
         .iter()
         .zip(ev)
@@ -241,7 +269,8 @@ fn fuse_frame_with(
     rec: Option<(&dyn PointOps, &dyn Localizer)>,
     model: Option<&ScoreModel>,
     evidence: Evidence,
-) -> (FrameOutput, Vec<BoxEvidence>) {
+) -> (FrameOutput, Vec<BoxEvidence>, StageTimes) {
+    let mut times = StageTimes::default();
     let mut ev_out: Vec<BoxEvidence> = Vec::new();
     let mut st = FrameStats {
         lidar_in: input.lidar.len(),
@@ -275,7 +304,9 @@ fn fuse_frame_with(
         if let Some(r) = &right {
             views.push(ViewInput { view: View::Right, size: right_size, dets: r });
         }
+        let t = std::time::Instant::now();
         let m = match_boxes(&lidar, input.calib, &views, cfg.matching.tau_b);
+        times.matching += t.elapsed();
         for (i, d) in lidar.iter().enumerate() {
             let index = lidar_idx[i];
             match m.status[i] {
@@ -290,7 +321,9 @@ fn fuse_frame_with(
                         });
                         let l = got.next().flatten();
                         let r = got.next().flatten();
+                        let t = std::time::Instant::now();
                         let f = semantic::fuse(Labelled::new(d.class, d.score), l, r, cfg.semantic.prior);
+                        times.semantic += t.elapsed();
                         if f.class != d.class {
                             st.relabelled += 1;
                         }
@@ -385,7 +418,9 @@ fn fuse_frame_with(
             right: &right_un,
         };
         let rcfg = crate::recovery::RecoveryConfig { prior: cfg.semantic.prior, ..cfg.recovery.clone() };
+        let t = std::time::Instant::now();
         let r = recover(&rin, &rcfg, ops, loc);
+        times.recovery += t.elapsed();
         st.pairs = r.stats.pairs;
         st.frustums_kept = r.stats.frustums_kept;
         st.recovered = r.dets.len();
@@ -393,6 +428,6 @@ fn fuse_frame_with(
         out.extend(r.dets.into_iter().map(|det| FusedDet { det, origin: Origin::Recovered }));
     }
     st.out = out.len();
-    (FrameOutput { dets: out, stats: st }, ev_out)
+    (FrameOutput { dets: out, stats: st }, ev_out, times)
 }
 
