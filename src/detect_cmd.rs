@@ -97,6 +97,12 @@ pub struct Args {
     /// Run the K-th of N deterministic shares of the split (K in 1..=N).
     #[arg(long, value_parser = parse_shard)]
     shard: Option<(usize, usize)>,
+    /// Also draw each frame (as `hlcf viz`: ground truth where labelled, the fused boxes with a
+    /// score of at least --viz-min-score) into DIR/<id>.png.
+    #[arg(long, value_name = "DIR")]
+    viz: Option<PathBuf>,
+    #[arg(long, default_value_t = 0.3)]
+    viz_min_score: f64,
 }
 
 /// Everything loaded once: the device, the networks, the point ops and the localizer.
@@ -369,6 +375,10 @@ pub fn run(args: Args) -> Result<()> {
             }
         }
     }
+    if let Some(v) = &args.viz {
+        kitti::guard_output_dir(v, Some(&args.data), &inputs).context("--viz")?;
+        std::fs::create_dir_all(v).with_context(|| format!("creating {}", v.display()))?;
+    }
     let branch_dir = |b: &str| args.out.join("branches").join(b);
     if args.keep_branches {
         for b in ["lidar", "image_2", "image_3"] {
@@ -417,11 +427,25 @@ pub fn run(args: Args) -> Result<()> {
             let t = Instant::now();
             kitti::write_objects_atomic(&result, &f.fused)?;
             times.add("write", t);
+
             Ok(())
         })();
         for e in &view_errors {
             pb.suspend(|| eprintln!("error: frame {id} {e}"));
             failed_views.push(json!({ "id": id, "error": e }));
+        }
+        // a drawing that fails is reported; the frame's result stands
+        if let (Ok(()), Some(v)) = (&res, &args.viz) {
+            let t = Instant::now();
+            let drawn = crate::viz::frame_png(&root, id, std::slice::from_ref(&result), args.viz_min_score, true)
+                .and_then(|(png, _)| Ok(kitti::write_atomic(&v.join(format!("{id}.png")), &png)?));
+            match drawn {
+                Ok(()) => times.add("viz", t),
+                Err(e) => {
+                    pb.suspend(|| eprintln!("error: frame {id} --viz: {e:#}"));
+                    failed_views.push(json!({ "id": id, "error": format!("viz: {e:#}") }));
+                }
+            }
         }
         match res {
             Ok(()) => {

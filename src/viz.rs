@@ -51,20 +51,30 @@ pub fn run(args: Args) -> Result<()> {
     let inputs: Vec<&std::path::Path> = args.dets.iter().map(|d| d.as_path()).collect();
     kitti::guard_output_file(&args.out, Some(&args.data), &inputs).context("--out")?;
     let id = crate::info_cmd::normalise_id(&args.frame)?;
-    let frame = root.frame(&id)?;
+    let (png, (w, h, n, sources)) = frame_png(&root, &id, &args.dets, args.min_score, !args.no_gt)?;
+    kitti::write_atomic(&args.out, &png)?;
+    println!("wrote {} ({w}x{h}, {n} boxes from {sources} sources)", args.out.display());
+    Ok(())
+}
+
+/// The drawing of frame `id` as PNG bytes: ground truth (with `gt`), then each of `dets` (a
+/// result file, or a folder holding `<id>.txt`), boxes with at least `min_score`. Also (width,
+/// height, boxes drawn, sources).
+pub fn frame_png(root: &KittiRoot, id: &str, dets: &[PathBuf], min_score: f64, gt: bool) -> Result<(Vec<u8>, (u32, u32, usize, usize))> {
+    let frame = root.frame(id)?;
     let calib = &frame.calib;
     let mut sources = Vec::new();
-    if !args.no_gt {
+    if gt {
         let labels = frame.labels.clone().unwrap_or_default();
         let boxes = labels.iter().filter(|o| o.class().is_some()).map(|o| (o.box3d(calib), o.kind.clone())).collect();
         sources.push(Source { name: "ground truth".into(), colour: Rgb(PALETTE[0]), boxes });
     }
-    for (k, d) in args.dets.iter().enumerate() {
+    for (k, d) in dets.iter().enumerate() {
         let file = if d.is_dir() { d.join(format!("{id}.txt")) } else { d.clone() };
         let objs = if file.exists() || !d.is_dir() { read_objects(&file, ScoreColumn::Optional)? } else { Vec::new() };
         let boxes = objs
             .iter()
-            .filter(|o| o.class().is_some() && o.score.unwrap_or(1.0) >= args.min_score && o.hwl[0] > 0.0)
+            .filter(|o| o.class().is_some() && o.score.unwrap_or(1.0) >= min_score && o.hwl[0] > 0.0)
             .map(|o| (o.box3d(calib), o.kind.clone()))
             .collect();
         let name = d.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| d.display().to_string());
@@ -74,10 +84,8 @@ pub fn run(args: Args) -> Result<()> {
     let img = render(&frame, &sources);
     let mut png = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).context("encoding PNG")?;
-    kitti::write_atomic(&args.out, &png)?;
     let n: usize = sources.iter().map(|s| s.boxes.len()).sum();
-    println!("wrote {} ({}x{}, {n} boxes from {} sources)", args.out.display(), img.width(), img.height(), sources.len());
-    Ok(())
+    Ok((png, (img.width(), img.height(), n, sources.len())))
 }
 
 /// Pixel scale of the bird's-eye view for an image of width `w`.

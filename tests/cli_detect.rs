@@ -233,3 +233,17 @@ fn bench_prints_the_speed_table() {
         }
     }
 }
+
+/// `--viz DIR` draws each frame as `hlcf viz` does.
+#[test]
+fn viz_draws_each_frame() {
+    let d = tempfile::tempdir().unwrap();
+    let (out, viz) = (d.path().join("out"), d.path().join("viz"));
+    let o = run(hlcf(&[])
+        .args(detect_args("data/sample", "data/sample/ImageSets/sample.txt", out.to_str().unwrap()))
+        .arg("--viz")
+        .arg(&viz));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let img = image::open(viz.join("000107.png")).expect("a PNG per frame");
+    assert!(img.width() >= 1242 && img.height() > 375, "{}x{}", img.width(), img.height());
+}
