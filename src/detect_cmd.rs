@@ -15,7 +15,7 @@
 //!   reported and the frame is fused without it (as `hlcf rgb` then `hlcf fuse` would). The exit
 //!   status says if anything failed.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result, bail};
 use fusion::localizer::{GeometricBaseline, Localizer};
 use geometry::{Class, Det2d};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -158,8 +158,24 @@ impl Networks {
             Some(p) => Box::new(crate::device::frustum_localizer(p, gpu.as_ref(), choice)?),
             None => Box::new(GeometricBaseline::default()),
         };
-        eprintln!("networks on {}", if crate::device::is_gpu(&device) { "the GPU (wgpu)" } else { "the CPU" });
-        Ok(Networks { device, pp, range, lidar_thresholds, frcnn, classes, ops, loc })
+        eprintln!(
+            "networks on {}",
+            if crate::device::is_gpu(&device) {
+                "the GPU (wgpu)"
+            } else {
+                "the CPU"
+            }
+        );
+        Ok(Networks {
+            device,
+            pp,
+            range,
+            lidar_thresholds,
+            frcnn,
+            classes,
+            ops,
+            loc,
+        })
     }
 }
 
@@ -177,7 +193,12 @@ fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
 pub fn shard_ids(ids: &[String], shard: Option<(usize, usize)>) -> Vec<String> {
     match shard {
         None => ids.to_vec(),
-        Some((k, n)) => ids.iter().enumerate().filter(|(i, _)| i % n == k - 1).map(|(_, id)| id.clone()).collect(),
+        Some((k, n)) => ids
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| i % n == k - 1)
+            .map(|(_, id)| id.clone())
+            .collect(),
     }
 }
 
@@ -186,7 +207,12 @@ fn read_rgb(path: &Path) -> Result<ImageU8> {
         bail!("{}: no such image", path.display());
     }
     let img = kitti::read_image(path)?;
-    Ok(ImageU8 { width: img.width() as usize, height: img.height() as usize, channels: 3, data: img.into_raw() })
+    Ok(ImageU8 {
+        width: img.width() as usize,
+        height: img.height() as usize,
+        channels: 3,
+        data: img.into_raw(),
+    })
 }
 
 /// A 2D detection as `hlcf rgb` writes it.
@@ -249,23 +275,49 @@ struct FrameOut {
     view_errors: Vec<String>,
 }
 
+/// One frame's inputs, read (and the images decoded) ahead of the networks.
+struct FrameRead {
+    pre: crate::fuse_cmd::Preloaded,
+    images: Vec<Result<ImageU8>>,
+}
+
+/// Read frame `id`: calibration, image sizes, point cloud, both images decoded.
+fn read_frame(root: &KittiRoot, id: &str) -> Result<FrameRead> {
+    let calib = root.calib(id)?;
+    let left_size = root.left_size(id)?;
+    let right_size = root.right_size(id)?;
+    let points = root.points(id)?;
+    let images = ["image_2", "image_3"].iter().map(|f| read_rgb(&root.path(f, id, "png"))).collect();
+    Ok(FrameRead {
+        pre: crate::fuse_cmd::Preloaded {
+            calib,
+            left_size,
+            right_size,
+            points,
+        },
+        images,
+    })
+}
+
 impl Pipeline<'_> {
     fn frame(&self, id: &str, times: &mut Timings) -> Result<FrameOut> {
-        let root = self.root;
         let t = Instant::now();
-        let calib = root.calib(id)?;
-        let size = root.left_size(id)?;
-        let points = root.points(id)?;
-        let images: Vec<Result<ImageU8>> = ["image_2", "image_3"].iter().map(|f| read_rgb(&root.path(f, id, "png"))).collect();
+        let read = read_frame(self.root, id)?;
         times.add("io", t);
+        self.frame_read(id, read, times)
+    }
+
+    fn frame_read(&self, id: &str, read: FrameRead, times: &mut Timings) -> Result<FrameOut> {
+        let FrameRead { pre, images } = read;
+        let (calib, size, points) = (&pre.calib, pre.left_size, &pre.points);
         let t = Instant::now();
-        let fov = kitti::fov_filter(&points, &calib, size);
+        let fov = kitti::fov_filter(points, calib, size);
         let input = kitti::range_filter(&fov, &self.nets.range);
         let dets = self.nets.pp.detect(&input).map_err(|e| crate::panics::with_quiet(e.into()))?;
         let lidar: Vec<Object> = dets
             .iter()
             .filter(|d| d.score >= self.nets.lidar_thresholds[d.class.index()])
-            .map(|d| kitti::object_from_det3d(d, &calib, size))
+            .map(|d| kitti::object_from_det3d(d, calib, size))
             .collect();
         times.add("lidar", t);
         // a view whose image is missing or unreadable has no detections (as `hlcf rgb` writes no
@@ -275,7 +327,10 @@ impl Pipeline<'_> {
         for (img, folder) in images.into_iter().zip(["image_2", "image_3"]) {
             match img.and_then(|img| self.nets.frcnn.detect(&img).map_err(|e| crate::panics::with_quiet(e.into()))) {
                 Ok(d) => {
-                    let objs: Vec<Object> = d.iter().filter_map(|d| self.nets.classes.get(d.label).map(|&c| rgb_object(d, c))).collect();
+                    let objs: Vec<Object> = d
+                        .iter()
+                        .filter_map(|d| self.nets.classes.get(d.label).map(|&c| rgb_object(d, c)))
+                        .collect();
                     views.push(Some(kitti::format_objects(&objs)));
                 }
                 Err(e) => {
@@ -289,15 +344,29 @@ impl Pipeline<'_> {
         let lidar_text = kitti::format_objects(&lidar);
         let named = |b: &str| PathBuf::from(format!("<{b} of frame {id}>"));
         let t = Instant::now();
-        let (fused, report) = self.fuser.fuse(id, |calib| {
+        let (fused, report) = self.fuser.fuse_frame(id, Some(&pre), |calib| {
             let objects = kitti::parse_objects(&lidar_text, &named("lidar"), ScoreColumn::Required)?;
             let lidar = crate::fuse_cmd::lidar_frame(objects, calib, false);
             let view = |k: usize, b: &str| -> Result<Option<Vec<Det2d>>> {
                 let Some(text) = &views[k] else { return Ok(None) };
                 let objs = kitti::parse_objects(text, &named(b), ScoreColumn::Required)?;
-                Ok(Some(objs.iter().filter_map(|o| Some(Det2d { bbox: o.bbox, class: o.class()?, score: o.score.unwrap_or(1.0) })).collect()))
+                Ok(Some(
+                    objs.iter()
+                        .filter_map(|o| {
+                            Some(Det2d {
+                                bbox: o.bbox,
+                                class: o.class()?,
+                                score: o.score.unwrap_or(1.0),
+                            })
+                        })
+                        .collect(),
+                ))
             };
-            Ok(crate::fuse_cmd::BranchDets { lidar, left: view(0, "image_2")?, right: view(1, "image_3")? })
+            Ok(crate::fuse_cmd::BranchDets {
+                lidar,
+                left: view(0, "image_2")?,
+                right: view(1, "image_3")?,
+            })
         })?;
         let total = t.elapsed().as_secs_f64() * 1e3;
         let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
@@ -306,7 +375,12 @@ impl Pipeline<'_> {
         times.add_ms("semantic_fusion", s);
         times.add_ms("detection_recovery", r);
         times.add_ms("fusion_other", (total - m - s - r).max(0.0));
-        Ok(FrameOut { fused, lidar_text, views, view_errors })
+        Ok(FrameOut {
+            fused,
+            lidar_text,
+            views,
+            view_errors,
+        })
     }
 }
 
@@ -388,7 +462,11 @@ pub fn run(args: Args) -> Result<()> {
     let cfg = crate::fuse_cmd::fusion_config(args.nets.config.as_deref(), false, &args.nets.set)?;
     let nets = Networks::load(&args.nets, args.nets.device)?;
     let device = nets.device.clone();
-    let pipe = Pipeline { root: &root, nets: &nets, fuser: fuser(&root, &cfg, &nets) };
+    let pipe = Pipeline {
+        root: &root,
+        nets: &nets,
+        fuser: fuser(&root, &cfg, &nets),
+    };
 
     let pb = ProgressBar::new(ids.len() as u64);
     pb.set_style(
@@ -401,68 +479,87 @@ pub fn run(args: Args) -> Result<()> {
     let mut failed_views: Vec<serde_json::Value> = Vec::new();
     let mut times = Timings::default();
     let (mut rss_every_10, mut peak_every_10): (Vec<Option<f64>>, Vec<Option<f64>>) = (Vec::new(), Vec::new());
-    for id in &ids {
-        pb.inc(1);
-        let result = args.out.join(format!("{id}.txt"));
-        if args.resume && result.is_file() {
-            skipped += 1;
-            continue;
-        }
-        let mut view_errors: Vec<String> = Vec::new();
-        let res = (|| -> Result<()> {
-            let f = pipe.frame(id, &mut times)?;
-            view_errors = f.view_errors;
-            if args.keep_branches {
-                kitti::write_atomic(&branch_dir("lidar").join(format!("{id}.txt")), f.lidar_text.as_bytes())?;
-                for (b, text) in ["image_2", "image_3"].iter().zip(&f.views) {
-                    let p = branch_dir(b).join(format!("{id}.txt"));
-                    match text {
-                        Some(text) => kitti::write_atomic(&p, text.as_bytes())?,
-                        None => {
-                            let _ = std::fs::remove_file(&p);
+    // --resume: frames with a result are done (written atomically and last, so complete)
+    let todo: Vec<&String> = ids
+        .iter()
+        .filter(|id| !(args.resume && args.out.join(format!("{id}.txt")).is_file()))
+        .collect();
+    skipped += ids.len() - todo.len();
+    pb.inc(skipped as u64);
+    // the next frames are read and their images decoded while the networks run on this one
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(Result<FrameRead>, f64)>(2);
+    std::thread::scope(|scope| {
+        let reader_root = &root;
+        let reader_todo = &todo;
+        scope.spawn(move || {
+            for id in reader_todo.iter() {
+                let t = Instant::now();
+                let r = read_frame(reader_root, id);
+                if tx.send((r, t.elapsed().as_secs_f64() * 1e3)).is_err() {
+                    break;
+                }
+            }
+        });
+        for (id, (read, io_ms)) in todo.iter().copied().zip(rx.iter()) {
+            pb.inc(1);
+            times.add_ms("io", io_ms);
+            let result = args.out.join(format!("{id}.txt"));
+            let mut view_errors: Vec<String> = Vec::new();
+            let res = (|| -> Result<()> {
+                let f = pipe.frame_read(id, read?, &mut times)?;
+                view_errors = f.view_errors;
+                if args.keep_branches {
+                    kitti::write_atomic(&branch_dir("lidar").join(format!("{id}.txt")), f.lidar_text.as_bytes())?;
+                    for (b, text) in ["image_2", "image_3"].iter().zip(&f.views) {
+                        let p = branch_dir(b).join(format!("{id}.txt"));
+                        match text {
+                            Some(text) => kitti::write_atomic(&p, text.as_bytes())?,
+                            None => {
+                                let _ = std::fs::remove_file(&p);
+                            }
                         }
                     }
                 }
-            }
-            let t = Instant::now();
-            kitti::write_objects_atomic(&result, &f.fused)?;
-            times.add("write", t);
+                let t = Instant::now();
+                kitti::write_objects_atomic(&result, &f.fused)?;
+                times.add("write", t);
 
-            Ok(())
-        })();
-        for e in &view_errors {
-            pb.suspend(|| eprintln!("error: frame {id} {e}"));
-            failed_views.push(json!({ "id": id, "error": e }));
-        }
-        // a drawing that fails is reported; the frame's result stands
-        if let (Ok(()), Some(v)) = (&res, &args.viz) {
-            let t = Instant::now();
-            let drawn = crate::viz::frame_png(&root, id, std::slice::from_ref(&result), args.viz_min_score, true)
-                .and_then(|(png, _)| Ok(kitti::write_atomic(&v.join(format!("{id}.png")), &png)?));
-            match drawn {
-                Ok(()) => times.add("viz", t),
+                Ok(())
+            })();
+            for e in &view_errors {
+                pb.suspend(|| eprintln!("error: frame {id} {e}"));
+                failed_views.push(json!({ "id": id, "error": e }));
+            }
+            // a drawing that fails is reported; the frame's result stands
+            if let (Ok(()), Some(v)) = (&res, &args.viz) {
+                let t = Instant::now();
+                let drawn = crate::viz::frame_png(&root, id, std::slice::from_ref(&result), args.viz_min_score, true)
+                    .and_then(|(png, _)| Ok(kitti::write_atomic(&v.join(format!("{id}.png")), &png)?));
+                match drawn {
+                    Ok(()) => times.add("viz", t),
+                    Err(e) => {
+                        pb.suspend(|| eprintln!("error: frame {id} --viz: {e:#}"));
+                        failed_views.push(json!({ "id": id, "error": format!("viz: {e:#}") }));
+                    }
+                }
+            }
+            match res {
+                Ok(()) => {
+                    done += 1;
+                    if done % 10 == 0 {
+                        rss_every_10.push(retained_mb());
+                        peak_every_10.push(peak_mb());
+                    }
+                }
                 Err(e) => {
-                    pb.suspend(|| eprintln!("error: frame {id} --viz: {e:#}"));
-                    failed_views.push(json!({ "id": id, "error": format!("viz: {e:#}") }));
+                    let msg = format!("{e:#}");
+                    pb.suspend(|| eprintln!("error: frame {id}: {msg}"));
+                    let removed = result.exists() && std::fs::remove_file(&result).is_ok();
+                    failed.push(json!({ "id": id, "error": msg, "removed_stale_result": removed }));
                 }
             }
         }
-        match res {
-            Ok(()) => {
-                done += 1;
-                if done % 10 == 0 {
-                    rss_every_10.push(retained_mb());
-                    peak_every_10.push(peak_mb());
-                }
-            }
-            Err(e) => {
-                let msg = format!("{e:#}");
-                pb.suspend(|| eprintln!("error: frame {id}: {msg}"));
-                let removed = result.exists() && std::fs::remove_file(&result).is_ok();
-                failed.push(json!({ "id": id, "error": msg, "removed_stale_result": removed }));
-            }
-        }
-    }
+    });
     pb.finish_and_clear();
     let summary = json!({
         "frames": ids.len(),
@@ -496,7 +593,12 @@ pub fn run(args: Args) -> Result<()> {
         failed_views.len()
     );
     if !failed.is_empty() || !failed_views.is_empty() {
-        bail!("{} frames and {} views failed (listed above and in {})", failed.len(), failed_views.len(), summary_path.display());
+        bail!(
+            "{} frames and {} views failed (listed above and in {})",
+            failed.len(),
+            failed_views.len(),
+            summary_path.display()
+        );
     }
     Ok(())
 }
@@ -549,9 +651,15 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     }
     let cfg = crate::fuse_cmd::fusion_config(args.nets.config.as_deref(), false, &args.nets.set)?;
     let nets = Networks::load(&args.nets, args.nets.device)?;
-    let pipe = Pipeline { root: &root, nets: &nets, fuser: fuser(&root, &cfg, &nets) };
+    let pipe = Pipeline {
+        root: &root,
+        nets: &nets,
+        fuser: fuser(&root, &cfg, &nets),
+    };
     let t = Instant::now();
-    let warm = pipe.frame(&ids[0], &mut Timings::default()).with_context(|| format!("warm-up frame {}", ids[0]))?;
+    let warm = pipe
+        .frame(&ids[0], &mut Timings::default())
+        .with_context(|| format!("warm-up frame {}", ids[0]))?;
     eprintln!("warm-up frame {}: {:.0} ms", ids[0], t.elapsed().as_secs_f64() * 1e3);
     drop(warm);
     let mut times = Timings::default();
@@ -565,7 +673,10 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     let total = t0.elapsed().as_secs_f64();
     let fps = args.frames as f64 / total;
     let device = if crate::device::is_gpu(&nets.device) { "GPU (wgpu)" } else { "CPU" };
-    println!("hlcf bench: {} frames on the {device} (warm-up excluded), {fps:.2} frames/s", args.frames);
+    println!(
+        "hlcf bench: {} frames on the {device} (warm-up excluded), {fps:.2} frames/s",
+        args.frames
+    );
     println!("| stage | mean ms | p95 ms |");
     println!("| --- | --- | --- |");
     let mut rows = serde_json::Map::new();
@@ -573,7 +684,10 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         if let Some(v) = times.0.get(key) {
             let (mean, p95) = Timings::stats(v);
             println!("| {what} | {mean:.1} | {p95:.1} |");
-            rows.insert(key.to_string(), json!({ "what": what, "mean_ms": mean, "p95_ms": p95, "n": v.len() }));
+            rows.insert(
+                key.to_string(),
+                json!({ "what": what, "mean_ms": mean, "p95_ms": p95, "n": v.len() }),
+            );
         }
     }
     println!("| whole pipeline | {:.1} | |", 1e3 / fps);
@@ -581,7 +695,8 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         println!("note: {missing_views} views had no image (their Faster R-CNN time is not in the table)");
     }
     if let Some(j) = &args.json {
-        let v = json!({ "device": device, "frames": args.frames, "frames_per_s": fps, "stages": rows, "views_without_image": missing_views });
+        let v =
+            json!({ "device": device, "frames": args.frames, "frames_per_s": fps, "stages": rows, "views_without_image": missing_views });
         kitti::write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
     }
     Ok(())

@@ -212,6 +212,14 @@ fn read_branches(args: &Args, left: &Rgb, right: Option<&Rgb>, id: &str, calib: 
     })
 }
 
+/// A frame read ahead: its calibration, image sizes and point cloud.
+pub(crate) struct Preloaded {
+    pub calib: Calib,
+    pub left_size: ImageSize,
+    pub right_size: Option<ImageSize>,
+    pub points: Vec<[f32; 4]>,
+}
+
 /// What the fusion of one frame found besides its objects.
 pub(crate) struct FrameReport {
     pub stats: FrameStats,
@@ -237,6 +245,14 @@ pub(crate) struct Fuser<'a> {
 impl Fuser<'_> {
     /// The frame's calibration and image sizes, then (with `dets`) its fused objects.
     pub(crate) fn fuse(&self, id: &str, dets: impl FnOnce(&Calib) -> Result<BranchDets>) -> Result<(Vec<Object>, FrameReport)> {
+        self.fuse_frame(id, None, dets)
+    }
+
+    /// [`Fuser::fuse`] on a frame already read (`hlcf detect` reads it ahead).
+    pub(crate) fn fuse_frame(&self, id: &str, pre: Option<&Preloaded>, dets: impl FnOnce(&Calib) -> Result<BranchDets>) -> Result<(Vec<Object>, FrameReport)> {
+        if let Some(p) = pre {
+            return self.fuse_read(id, &p.calib, (p.left_size, false), p.right_size, Some(&p.points), dets);
+        }
         let root = self.root;
         let calib_path = root.path("calib", id, "txt");
         let calib = root.calib(id)?;
@@ -255,15 +271,39 @@ impl Fuser<'_> {
             (s, true)
         };
         let right_size = root.right_size(id)?;
+        self.fuse_read(id, &calib, (left_size, size_from_focal), right_size, None, dets)
+    }
+
+    /// The fusion of a frame whose calibration and sizes are known; `raw_points` is its point
+    /// cloud when already read (else it is read here where needed).
+    fn fuse_read(
+        &self,
+        id: &str,
+        calib: &Calib,
+        (left_size, size_from_focal): (ImageSize, bool),
+        right_size: Option<ImageSize>,
+        raw_points: Option<&[[f32; 4]]>,
+        dets: impl FnOnce(&Calib) -> Result<BranchDets>,
+    ) -> Result<(Vec<Object>, FrameReport)> {
+        let root = self.root;
+        let calib = calib.clone();
         let BranchDets { lidar: LidarFrame { objects, lidar, det_obj, .. }, left, right } = dets(&calib)?;
         let velo = root.path("velodyne", id, "bin");
+        let has_points = raw_points.is_some() || velo.exists();
         let model_points = self.model.is_some_and(|m| m.uses_points());
-        if model_points && !velo.exists() {
+        if model_points && !has_points {
             bail!("{}: missing, and the score model counts the points inside the boxes", velo.display());
         }
-        let points = if (self.cfg.modules.recovery && self.right_input || model_points) && velo.exists() {
-            let p = root.points(id)?;
-            let p = kitti::range_filter(&p, &kitti::POINT_CLOUD_RANGE);
+        let points = if (self.cfg.modules.recovery && self.right_input || model_points) && has_points {
+            let read;
+            let p = match raw_points {
+                Some(p) => p,
+                None => {
+                    read = root.points(id)?;
+                    &read
+                }
+            };
+            let p = kitti::range_filter(p, &kitti::POINT_CLOUD_RANGE);
             Some(kitti::fov_filter(&p, &calib, left_size))
         } else {
             None

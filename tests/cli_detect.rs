@@ -170,7 +170,8 @@ fn bad_frames_are_reported_and_the_others_go_on() {
 }
 
 /// Resident memory stays flat over a run: after 100 frames (the shared frames repeated, as
-/// links under new ids) within 5% of after 10, as summary.json reports it.
+/// links under new ids) within 5% of after 10, as summary.json reports it. The run has 110
+/// frames, so that at both points the reader is a few frames ahead.
 #[test]
 fn memory_stays_flat_over_100_frames() {
     let d = tempfile::tempdir().unwrap();
@@ -180,7 +181,7 @@ fn memory_stays_flat_over_100_frames() {
         std::fs::create_dir_all(root.join(f)).unwrap();
     }
     let mut split = String::new();
-    for k in 0..100 {
+    for k in 0..110 {
         let (from, to) = (&ids[k % ids.len()], format!("{k:06}"));
         for (f, ext) in [("calib", "txt"), ("velodyne", "bin"), ("image_2", "png"), ("image_3", "png")] {
             let s = src.join(format!("training/{f}/{from}.{ext}"));
@@ -195,7 +196,7 @@ fn memory_stays_flat_over_100_frames() {
     let out = d.path().join("out");
     run(hlcf(&[]).args(detect_args(root.to_str().unwrap(), split_path.to_str().unwrap(), out.to_str().unwrap())));
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(summary["detected"], 100, "{summary}");
+    assert_eq!(summary["detected"], 110, "{summary}");
     let (a, b) = (summary["rss_mb"]["after_10_frames"].as_f64().unwrap(), summary["rss_mb"]["after_100_frames"].as_f64().unwrap());
     eprintln!("resident memory after 10 frames {a:.1} MB, after 100 {b:.1} MB");
     assert!((b - a).abs() <= 0.05 * a, "resident memory grew from {a:.1} MB after 10 frames to {b:.1} MB after 100");
