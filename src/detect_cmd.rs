@@ -324,13 +324,18 @@ impl Pipeline<'_> {
         // file for it and `hlcf fuse` then reads none); it is reported
         let (mut views, mut view_errors) = (Vec::with_capacity(2), Vec::new());
         let t = Instant::now();
-        for (img, folder) in images.into_iter().zip(["image_2", "image_3"]) {
-            match img.and_then(|img| self.nets.frcnn.detect(&img).map_err(|e| crate::panics::with_quiet(e.into()))) {
+        // both views as one batch where the engine allows (the same padded size on Burn's engine)
+        let folders = ["image_2", "image_3"];
+        let ok: Vec<&ImageU8> = images.iter().filter_map(|i| i.as_ref().ok()).collect();
+        let mut dets = self.nets.frcnn.detect_many(&ok).into_iter();
+        for (img, folder) in images.iter().zip(folders) {
+            let d = match img {
+                Ok(_) => dets.next().expect("one result per image").map_err(|e| crate::panics::with_quiet(e.into())),
+                Err(e) => Err(anyhow::anyhow!("{e:#}")),
+            };
+            match d {
                 Ok(d) => {
-                    let objs: Vec<Object> = d
-                        .iter()
-                        .filter_map(|d| self.nets.classes.get(d.label).map(|&c| rgb_object(d, c)))
-                        .collect();
+                    let objs: Vec<Object> = d.iter().filter_map(|d| self.nets.classes.get(d.label).map(|&c| rgb_object(d, c))).collect();
                     views.push(Some(kitti::format_objects(&objs)));
                 }
                 Err(e) => {

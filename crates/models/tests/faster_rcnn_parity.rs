@@ -375,3 +375,39 @@ fn degenerate_images_are_errors() {
     // a 1x1 image is tiny, not wrong
     m.detect(&img(1, 1, 3)).expect("a 1x1 image");
 }
+
+/// A stereo pair through `detect_many` (one batch on Burn's engine) gives each image's `detect`.
+fn pair_as_one_batch(dev: &Device, engine: Engine, name: &str) {
+    let f = fixture();
+    let m = FasterRcnn::load_bytes(f.config.clone(), f.weights.clone(), "tiny", dev).unwrap().with_engine(engine).unwrap();
+    let l = read_png(&testdata::sample_root().join("training/image_2/000107.png"));
+    let r = read_png(&testdata::sample_root().join("training/image_3/000107.png"));
+    let many = m.detect_many(&[&l, &r]);
+    for (img, got) in [&l, &r].into_iter().zip(many) {
+        let want = m.detect(img).unwrap();
+        let got = got.unwrap();
+        assert_eq!(got.len(), want.len(), "{name}");
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!(g.label, w.label, "{name}");
+            // (coordinates, not IoU: the tiny model clips some boxes to zero height)
+            let d = (0..4).map(|k| (g.bbox[k] - w.bbox[k]).abs()).fold(0.0f32, f32::max);
+            assert!((g.score - w.score).abs() < 1e-4 && d < 0.05, "{name}: {g:?} vs {w:?}");
+        }
+    }
+    // an image that cannot be taken fails alone
+    let bad = ImageU8 { width: 60_000, height: 1, channels: 3, data: vec![0; 180_000] };
+    let many = m.detect_many(&[&l, &bad]);
+    assert!(many[0].is_ok() && many[1].is_err(), "{name}");
+}
+
+#[test]
+fn pair_as_one_batch_flex() {
+    pair_as_one_batch(&Device::flex(), Engine::Burn, "flex");
+    pair_as_one_batch(&Device::flex(), Engine::Host, "cpu engine");
+}
+
+#[test]
+fn pair_as_one_batch_wgpu() {
+    let Some(dev) = common::wgpu_device() else { return };
+    pair_as_one_batch(&dev, Engine::Burn, "wgpu");
+}

@@ -183,6 +183,57 @@ impl FasterRcnn {
 
     /// Detections on an image (RGB, 8 bits), in its own pixels.
     pub fn detect(&self, img: &ImageU8) -> Result<Vec<Detection>, Error> {
+        let input = self.prepare(img)?;
+        Ok(self.run(&input, false)?.0)
+    }
+
+    /// Detections on several images (a stereo pair). On Burn's engine, images whose inputs have
+    /// the same padded size (KITTI's left and right) go through the network as one batch; the
+    /// CPU engine runs them one after the other. Each image's detections are what `detect` gives.
+    /// An image that cannot be taken (see `detect`) fails alone.
+    pub fn detect_many(&self, imgs: &[&ImageU8]) -> Vec<Result<Vec<Detection>, Error>> {
+        let inputs: Vec<Result<NetInput, Error>> = imgs.iter().map(|i| self.prepare(i)).collect();
+        let ok: Vec<&NetInput> = inputs.iter().filter_map(|i| i.as_ref().ok()).collect();
+        let same = ok.windows(2).all(|w| w[0].padded_hw == w[1].padded_hw);
+        if self.host.is_some() || ok.len() < 2 || !same {
+            return inputs.into_iter().map(|i| Ok(self.run(&i?, false)?.0)).collect();
+        }
+        let batch = crate::guarded("Faster R-CNN", &self.device, || self.run_batch(&ok));
+        let mut batch = match batch {
+            Ok(b) => b.into_iter(),
+            Err(e) => {
+                let msg = e.to_string();
+                return inputs.into_iter().map(|i| i.and(Err(Error::Backend(msg.clone())))).collect();
+            }
+        };
+        inputs.into_iter().map(|i| i.map(|_| batch.next().expect("one result per input"))).collect()
+    }
+
+    /// The network on a batch of same-size inputs, then each image's stages.
+    fn run_batch(&self, inputs: &[&NetInput]) -> Result<Vec<Vec<Detection>>, Error> {
+        let (ph, pw) = inputs[0].padded_hw;
+        let n = inputs.len();
+        let data: Vec<f32> = inputs.iter().flat_map(|i| i.data.iter().copied()).collect();
+        let x = Tensor::<4>::from_data(TensorData::new(data, [n, 3, ph, pw]), &self.device);
+        let (_, ps) = self.net.features(x);
+        let heads = self.net.rpn_head.forward(&ps);
+        let mut out = Vec::with_capacity(n);
+        for (b, input) in inputs.iter().enumerate() {
+            let one = |t: &Tensor<4>| t.clone().narrow(0, b, 1);
+            let mut rpn = Vec::with_capacity(heads.len());
+            for (c, r) in &heads {
+                rpn.push((host_map(one(c))?, host_map(one(r))?));
+            }
+            let neck = Neck::Device(ps.iter().map(one).collect());
+            let (proposals, _) = self.proposals(&rpn, input.img_hw)?;
+            let (_, cls, reg) = self.roi_stage(&neck, &proposals, false)?;
+            out.push(self.detections(&proposals, &cls, &reg, input)?);
+        }
+        Ok(out)
+    }
+
+    /// The checks and pre-processing of one image.
+    fn prepare(&self, img: &ImageU8) -> Result<NetInput, Error> {
         if img.channels != 3 || img.width == 0 || img.height == 0 {
             return Err(Error::Config(format!(
                 "Faster R-CNN needs a non-empty 3-channel image, got {}x{}x{}",
@@ -199,8 +250,7 @@ impl FasterRcnn {
                 img.width, img.height, self.config.resize_scale
             )));
         }
-        let (_, input) = preprocess::prepare(img, self.config.resize_scale);
-        Ok(self.run(&input, false)?.0)
+        Ok(preprocess::prepare(img, self.config.resize_scale).1)
     }
 
     /// The network and both stages on a prepared input; with `keep`, every intermediate too.
