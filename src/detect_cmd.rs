@@ -140,17 +140,8 @@ impl Networks {
             Some(p) => FasterRcnnConfig::from_json_file(p)?,
             None => FasterRcnnConfig::release(),
         };
-        let classes: Vec<Class> = rgb_config
-            .classes
-            .iter()
-            .map(|n| Class::from_name(n).ok_or_else(|| anyhow::anyhow!("rgb model config: class {n:?} is not Car, Pedestrian or Cyclist")))
-            .collect::<Result<_>>()?;
-        let contract = if rgb_config.num_anchors() == 3 {
-            weights_convert::Model::FasterRcnnR101FpnKitti3ClassStock
-        } else {
-            weights_convert::Model::FasterRcnnR101FpnKitti3Class
-        };
-        let rgb_bytes = crate::device::weights_bytes(&a.rgb_weights, contract, a.rgb_keys.as_deref())?;
+        let classes = crate::rgb_cmd::classes_of(&rgb_config)?;
+        let rgb_bytes = crate::device::weights_bytes(&a.rgb_weights, crate::rgb_cmd::contract_of(&rgb_config), a.rgb_keys.as_deref())?;
         let frcnn = FasterRcnn::load_bytes(rgb_config, rgb_bytes, &a.rgb_weights.display().to_string(), &device)
             .map_err(|e| crate::panics::with_quiet(e.into()))?;
         let ops = crate::device::point_ops_on(gpu.as_ref());
@@ -199,35 +190,6 @@ pub fn shard_ids(ids: &[String], shard: Option<(usize, usize)>) -> Vec<String> {
             .filter(|(i, _)| i % n == k - 1)
             .map(|(_, id)| id.clone())
             .collect(),
-    }
-}
-
-fn read_rgb(path: &Path) -> Result<ImageU8> {
-    if !path.is_file() {
-        bail!("{}: no such image", path.display());
-    }
-    let img = kitti::read_image(path)?;
-    Ok(ImageU8 {
-        width: img.width() as usize,
-        height: img.height() as usize,
-        channels: 3,
-        data: img.into_raw(),
-    })
-}
-
-/// A 2D detection as `hlcf rgb` writes it.
-fn rgb_object(d: &models::faster_rcnn::Detection, class: Class) -> Object {
-    let b = d.bbox;
-    Object {
-        kind: class.name().to_string(),
-        truncated: -1.0,
-        occluded: -1,
-        alpha: -10.0,
-        bbox: geometry::Box2d::new(b[0] as f64, b[1] as f64, b[2] as f64, b[3] as f64),
-        hwl: [-1.0, -1.0, -1.0],
-        loc: [-1000.0, -1000.0, -1000.0],
-        ry: -10.0,
-        score: Some(d.score as f64),
     }
 }
 
@@ -287,7 +249,7 @@ fn read_frame(root: &KittiRoot, id: &str) -> Result<FrameRead> {
     let left_size = root.left_size(id)?;
     let right_size = root.right_size(id)?;
     let points = root.points(id)?;
-    let images = ["image_2", "image_3"].iter().map(|f| read_rgb(&root.path(f, id, "png"))).collect();
+    let images = ["image_2", "image_3"].iter().map(|f| crate::rgb_cmd::read_rgb(&root.path(f, id, "png"))).collect();
     Ok(FrameRead {
         pre: crate::fuse_cmd::Preloaded {
             calib,
@@ -335,7 +297,7 @@ impl Pipeline<'_> {
             };
             match d {
                 Ok(d) => {
-                    let objs: Vec<Object> = d.iter().filter_map(|d| self.nets.classes.get(d.label).map(|&c| rgb_object(d, c))).collect();
+                    let objs: Vec<Object> = d.iter().filter_map(|d| self.nets.classes.get(d.label).map(|&c| crate::rgb_cmd::object(d, c))).collect();
                     views.push(Some(kitti::format_objects(&objs)));
                 }
                 Err(e) => {

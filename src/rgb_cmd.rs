@@ -56,7 +56,7 @@ pub struct Args {
 }
 
 /// A detection as a KITTI result line with the 3D fields set to the devkit's "none" values.
-fn object(d: &models::faster_rcnn::Detection, class: Class) -> kitti::Object {
+pub(crate) fn object(d: &models::faster_rcnn::Detection, class: Class) -> kitti::Object {
     let b = d.bbox;
     kitti::Object {
         kind: class.name().to_string(),
@@ -71,12 +71,31 @@ fn object(d: &models::faster_rcnn::Detection, class: Class) -> kitti::Object {
     }
 }
 
-fn read_rgb(path: &Path) -> Result<ImageU8> {
+pub(crate) fn read_rgb(path: &Path) -> Result<ImageU8> {
     if !path.is_file() {
         anyhow::bail!("{}: no such image", path.display());
     }
     let img = kitti::read_image(path)?;
     Ok(ImageU8 { width: img.width() as usize, height: img.height() as usize, channels: 3, data: img.into_raw() })
+}
+
+/// Our class of each of the model's labels.
+pub(crate) fn classes_of(config: &FasterRcnnConfig) -> Result<Vec<Class>> {
+    config
+        .classes
+        .iter()
+        .map(|n| Class::from_name(n).ok_or_else(|| anyhow::anyhow!("model config: class {n:?} is not Car, Pedestrian or Cyclist")))
+        .collect()
+}
+
+/// The key list a .pth is checked against: the release's 4-anchor model, or mmdet's stock
+/// 3-anchor one when the model config has three anchors per location.
+pub(crate) fn contract_of(config: &FasterRcnnConfig) -> weights_convert::Model {
+    if config.num_anchors() == 3 {
+        weights_convert::Model::FasterRcnnR101FpnKitti3ClassStock
+    } else {
+        weights_convert::Model::FasterRcnnR101FpnKitti3Class
+    }
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -94,11 +113,7 @@ pub fn run(args: Args) -> Result<()> {
         Some(p) => FasterRcnnConfig::from_json_file(p)?,
         None => FasterRcnnConfig::release(),
     };
-    let classes: Vec<Class> = config
-        .classes
-        .iter()
-        .map(|n| Class::from_name(n).ok_or_else(|| anyhow::anyhow!("model config: class {n:?} is not Car, Pedestrian or Cyclist")))
-        .collect::<Result<_>>()?;
+    let classes = classes_of(&config)?;
     let views: Vec<(&str, geometry::View)> = match args.view {
         ViewChoice::Left => vec![("image_2", geometry::View::Left)],
         ViewChoice::Right => vec![("image_3", geometry::View::Right)],
@@ -108,14 +123,7 @@ pub fn run(args: Args) -> Result<()> {
         let d = args.out.join(folder);
         std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
     }
-    // the key list of a .pth: the release's 4-anchor model, or mmdet's stock 3-anchor one
-    // when the model config has three anchors per location (or --keys names another)
-    let contract_model = if config.num_anchors() == 3 {
-        weights_convert::Model::FasterRcnnR101FpnKitti3ClassStock
-    } else {
-        weights_convert::Model::FasterRcnnR101FpnKitti3Class
-    };
-    let weights = crate::device::weights_bytes(&args.weights, contract_model, args.keys.as_deref())?;
+    let weights = crate::device::weights_bytes(&args.weights, contract_of(&config), args.keys.as_deref())?;
     let device = crate::device::burn_device(args.device)?;
     let what = args.weights.display().to_string();
     let load = |device: &burn::tensor::Device| {
