@@ -317,17 +317,7 @@ impl Pipeline<'_> {
             let view = |k: usize, b: &str| -> Result<Option<Vec<Det2d>>> {
                 let Some(text) = &views[k] else { return Ok(None) };
                 let objs = kitti::parse_objects(text, &named(b), ScoreColumn::Required)?;
-                Ok(Some(
-                    objs.iter()
-                        .filter_map(|o| {
-                            Some(Det2d {
-                                bbox: o.bbox,
-                                class: o.class()?,
-                                score: o.score.unwrap_or(1.0),
-                            })
-                        })
-                        .collect(),
-                ))
+                Ok(Some(crate::fuse_cmd::det2d_of(&objs)))
             };
             Ok(crate::fuse_cmd::BranchDets {
                 lidar,

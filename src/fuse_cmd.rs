@@ -161,12 +161,7 @@ impl Rgb {
                 if !p.exists() {
                     return Ok(None);
                 }
-                let objs = kitti::read_objects(&p, ScoreColumn::Required)?;
-                Ok(Some(
-                    objs.iter()
-                        .filter_map(|o| Some(Det2d { bbox: o.bbox, class: o.class()?, score: o.score.unwrap_or(1.0) }))
-                        .collect(),
-                ))
+                Ok(Some(det2d_of(&kitti::read_objects(&p, ScoreColumn::Required)?)))
             }
         }
     }
@@ -177,6 +172,17 @@ impl Rgb {
             Rgb::Dir(d) => txt_ids(d),
         }
     }
+}
+
+/// A KITTI-format 2D result file's lines of our classes as detections.
+pub(crate) fn det2d_of(objects: &[Object]) -> Vec<Det2d> {
+    objects.iter().filter_map(|o| Some(Det2d { bbox: o.bbox, class: o.class()?, score: o.score.unwrap_or(1.0) })).collect()
+}
+
+/// The points the fusion uses (Detection Recovery, the score model's counts): the sweep cropped
+/// to the LiDAR range and to image_2's field of view.
+pub(crate) fn fusion_points(raw: &[[f32; 4]], calib: &Calib, left_size: ImageSize) -> Vec<[f32; 4]> {
+    kitti::fov_filter(&kitti::range_filter(raw, &kitti::POINT_CLOUD_RANGE), calib, left_size)
 }
 
 fn txt_ids(dir: &Path) -> Result<BTreeSet<String>> {
@@ -286,8 +292,7 @@ impl Fuser<'_> {
         dets: impl FnOnce(&Calib) -> Result<BranchDets>,
     ) -> Result<(Vec<Object>, FrameReport)> {
         let root = self.root;
-        let calib = calib.clone();
-        let BranchDets { lidar: LidarFrame { objects, lidar, det_obj, .. }, left, right } = dets(&calib)?;
+        let BranchDets { lidar: LidarFrame { objects, lidar, det_obj, .. }, left, right } = dets(calib)?;
         let velo = root.path("velodyne", id, "bin");
         let has_points = raw_points.is_some() || velo.exists();
         let model_points = self.model.is_some_and(|m| m.uses_points());
@@ -303,8 +308,7 @@ impl Fuser<'_> {
                     &read
                 }
             };
-            let p = kitti::range_filter(p, &kitti::POINT_CLOUD_RANGE);
-            Some(kitti::fov_filter(&p, &calib, left_size))
+            Some(fusion_points(p, calib, left_size))
         } else {
             None
         };

@@ -101,9 +101,7 @@ pub fn run(args: Args) -> Result<()> {
             None => None,
         };
         let pts = if points {
-            let p = root.points(id)?;
-            let p = kitti::range_filter(&p, &kitti::POINT_CLOUD_RANGE);
-            Some(kitti::fov_filter(&p, &calib, left_size))
+            Some(crate::fuse_cmd::fusion_points(&root.points(id)?, &calib, left_size))
         } else {
             None
         };
