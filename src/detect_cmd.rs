@@ -396,6 +396,10 @@ pub fn run(args: Args) -> Result<()> {
     let mut inputs = args.nets.inputs();
     inputs.extend(args.split.as_deref());
     kitti::guard_output_dir(&args.out, Some(&args.data), &inputs).context("--out")?;
+    let cfg = crate::fuse_cmd::fusion_config(args.nets.config.as_deref(), false, &args.nets.set)?;
+    let nets = Networks::load(&args.nets, args.nets.device)?;
+    let device = nets.device.clone();
+    // the output folders once the networks are loaded: a bad checkpoint leaves nothing behind
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     // a killed run may leave the temporary files of its atomic writes (.<id>.txt.<random>.tmp)
     if let Ok(entries) = std::fs::read_dir(&args.out) {
@@ -416,9 +420,6 @@ pub fn run(args: Args) -> Result<()> {
             std::fs::create_dir_all(branch_dir(b)).with_context(|| format!("creating {}", branch_dir(b).display()))?;
         }
     }
-    let cfg = crate::fuse_cmd::fusion_config(args.nets.config.as_deref(), false, &args.nets.set)?;
-    let nets = Networks::load(&args.nets, args.nets.device)?;
-    let device = nets.device.clone();
     let pipe = Pipeline {
         root: &root,
         nets: &nets,

@@ -119,10 +119,6 @@ pub fn run(args: Args) -> Result<()> {
         ViewChoice::Right => vec![("image_3", geometry::View::Right)],
         ViewChoice::Both => vec![("image_2", geometry::View::Left), ("image_3", geometry::View::Right)],
     };
-    for (folder, _) in &views {
-        let d = args.out.join(folder);
-        std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
-    }
     let weights = crate::device::weights_bytes(&args.weights, contract_of(&config), args.keys.as_deref())?;
     let device = crate::device::burn_device(args.device)?;
     let what = args.weights.display().to_string();
@@ -132,6 +128,11 @@ pub fn run(args: Args) -> Result<()> {
             .with_context(|| format!("loading {what}"))
     };
     let mut model = crate::device::load_network(&device, args.device, "Faster R-CNN", &load)?;
+    // the output folders once the model is loaded: a bad checkpoint leaves nothing behind
+    for (folder, _) in &views {
+        let d = args.out.join(folder);
+        std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
+    }
     let say_device = |m: &FasterRcnn| {
         eprintln!("Faster R-CNN: {}", if crate::device::is_gpu(m.device()) { "Burn on the GPU (wgpu)" } else { "Burn on the CPU (flex)" })
     };
