@@ -6,6 +6,7 @@
 //! - [`faster_rcnn`]: the RGB branch (mmdet Faster R-CNN ResNet-FPN, the release's R101).
 //! - [`frustum_pointnet`]: Detection Recovery's learned localizer (the release's Frustum PointNet).
 
+pub mod batch_norm_relu;
 pub mod cpu_engine;
 pub mod device;
 pub mod faster_rcnn;

@@ -67,18 +67,41 @@ pub fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
         // one pass over the rows for the scale: gamma / std is per channel
         let scale = gamma / var.clone().add_scalar(bn.epsilon).sqrt();
         let y = (centred * scale + beta).reshape([m, c]);
-        let unbiased = if m > 1 { var.detach().mul_scalar(m as f64 / (m - 1) as f64) } else { var.detach() };
-        let mom = bn.momentum;
-        let rm = bn.running_mean.value_sync().to_device(&device);
-        let rv = bn.running_var.value_sync().to_device(&device);
-        bn.running_mean.update((rm.mul_scalar(1.0 - mom) + mean.detach().reshape([c]).mul_scalar(mom)).detach());
-        bn.running_var.update((rv.mul_scalar(1.0 - mom) + unbiased.reshape([c]).mul_scalar(mom)).detach());
+        update_running_stats(bn, mean.detach().reshape([c]), var.detach().reshape([c]), m, c);
         y
     } else {
         let rm = bn.running_mean.value().to_device(&device).unsqueeze_dim::<2>(0);
         let rv = bn.running_var.value().to_device(&device).unsqueeze_dim::<2>(0);
         (x - rm) * (gamma / rv.add_scalar(bn.epsilon).sqrt()) + beta
     }
+}
+
+/// `relu(batch_norm_rows(bn, x))`. In training on the CPU backend, one fused operation
+/// ([`crate::batch_norm_relu`]) computes it with its own backward; elsewhere the composition.
+pub fn batch_norm_relu_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+    let device = x.device();
+    if !(device.is_autodiff() && bn.training.is_enabled() && crate::batch_norm_relu::supported(&device)) {
+        return relu(batch_norm_rows(bn, x));
+    }
+    let [m, c] = x.dims();
+    let (y, mean, var) = crate::batch_norm_relu::batch_norm_relu_train(x, bn.gamma.val(), bn.beta.val(), bn.epsilon as f32);
+    update_running_stats(bn, mean, var, m, c);
+    y
+}
+
+/// The running statistics' update from a batch's mean and biased variance (`[channels]`,
+/// detached), as PyTorch: the running variance takes the unbiased variance.
+fn update_running_stats(bn: &BatchNorm, mean: Tensor<1>, var: Tensor<1>, m: usize, c: usize) {
+    let device = mean.device();
+    let unbiased = if m > 1 { var.mul_scalar(m as f64 / (m - 1) as f64) } else { var };
+    let mom = bn.momentum;
+    let rm = bn.running_mean.value_sync().to_device(&device);
+    let rv = bn.running_var.value_sync().to_device(&device);
+    bn.running_mean.update((rm.mul_scalar(1.0 - mom) + mean.reshape([c]).mul_scalar(mom)).detach());
+    bn.running_var.update((rv.mul_scalar(1.0 - mom) + unbiased.reshape([c]).mul_scalar(mom)).detach());
+    // Burn keeps an update pending (per thread) until the next `value_sync`; what a checkpoint
+    // or an inference copy reads is the synced value, which would lag by one batch.
+    let _ = (bn.running_mean.value_sync(), bn.running_var.value_sync());
 }
 
 /// The largest divisor of `m` not above sqrt(m): rows per block of a two-level reduction.
@@ -94,13 +117,13 @@ impl ConvBn2d {
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let [o, i, _, _] = self.conv.weight.dims();
         let w = self.conv.weight.val().reshape([o, i]);
-        relu(batch_norm_rows(&self.bn, pointwise(x, w, self.conv.bias.as_ref().map(|b| b.val()))))
+        batch_norm_relu_rows(&self.bn, pointwise(x, w, self.conv.bias.as_ref().map(|b| b.val())))
     }
 }
 
 impl ConvBn1d {
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        relu(batch_norm_rows(&self.bn, conv1(&self.conv, x)))
+        batch_norm_relu_rows(&self.bn, conv1(&self.conv, x))
     }
 }
 
@@ -355,14 +378,14 @@ impl SaBackbone {
 impl TNet {
     /// `[batch * s, 3]` centred object points -> `[batch, 3]` centre residual.
     pub fn forward(&self, x: Tensor<2>, batch: usize, s: usize, one_hot: Tensor<2>) -> Tensor<2> {
-        let x = relu(batch_norm_rows(&self.bn1, conv1(&self.conv1, x)));
-        let x = relu(batch_norm_rows(&self.bn2, conv1(&self.conv2, x)));
-        let x = relu(batch_norm_rows(&self.bn3, conv1(&self.conv3, x)));
+        let x = batch_norm_relu_rows(&self.bn1, conv1(&self.conv1, x));
+        let x = batch_norm_relu_rows(&self.bn2, conv1(&self.conv2, x));
+        let x = batch_norm_relu_rows(&self.bn3, conv1(&self.conv3, x));
         let c = x.dims()[1];
         let x = x.reshape([batch, s, c]).max_dim(1).reshape([batch, c]);
         let x = Tensor::cat(vec![x, one_hot], 1);
-        let x = relu(batch_norm_rows(&self.bn4, self.fc1.forward(x)));
-        let x = relu(batch_norm_rows(&self.bn5, self.fc2.forward(x)));
+        let x = batch_norm_relu_rows(&self.bn4, self.fc1.forward(x));
+        let x = batch_norm_relu_rows(&self.bn5, self.fc2.forward(x));
         self.fc3.forward(x)
     }
 }
@@ -599,7 +622,7 @@ impl FrustumPointNetNet {
         let box_features = box_levels.last().and_then(|l| l.feats.clone()).expect("SA levels have features");
         let mut x = Tensor::cat(vec![box_features.clone(), one_hot], 1);
         for (fc, norm) in self.fc_layers.iter().zip(&self.bn_layers) {
-            x = relu(batch_norm_rows(norm, fc.forward(x)));
+            x = batch_norm_relu_rows(norm, fc.forward(x));
         }
         let outputs = self.output_fc.forward(x);
         Ok(Forward {

@@ -1,0 +1,409 @@
+//! Training-mode BatchNorm followed by ReLU over the rows of `[rows, channels]`, as ONE operation
+//! on Burn's CPU backend, forward and backward.
+//!
+//! Why: composed of tensor ops, train-mode BatchNorm + ReLU records about ten autodiff nodes,
+//! and each is a full pass over the map forward and again backward (about 35 passes and as many
+//! fresh buffers); the localizer's largest maps are 0.5M rows x 128 channels. Here the forward
+//! is two passes (statistics, then the normalised and rectified output) and the backward two
+//! (the two per-channel sums, then the input gradient), with f64 accumulators as PyTorch's CPU
+//! kernels use. Burn's own `batch_norm_train` is one autodiff node too, but flex runs its
+//! default body (strided copies and a pass per primitive op), which measured slower than the
+//! composition (`cargo bench --bench batch_norm`).
+//!
+//! The op is a Burn backend extension on flex and on autodiff-over-flex; other devices keep the
+//! composition in [`crate::frustum_pointnet::network::batch_norm_rows`].
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::Autodiff;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{AutodiffBackend, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
+use burn::tensor::{Device, Tensor, TensorData};
+use rayon::prelude::*;
+
+/// Rows per task of the parallel passes.
+const ROWS_PER_TASK: usize = 4096;
+
+#[backend_extension(Flex, Autodiff)]
+pub trait BatchNormReluBackend: Backend {
+    /// `relu(gamma * (x - mean) / sqrt(var + eps) + beta)` with the batch's per-channel mean
+    /// and biased variance over the rows of `x` `[rows, channels]`; returns the output, the
+    /// mean and the variance (`[channels]` each).
+    fn batch_norm_relu_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
+    /// The gradients of [`Self::batch_norm_relu_train`] for `x`, `gamma` and `beta`, from the
+    /// forward's input, output and statistics and the output's gradient.
+    fn batch_norm_relu_train_backward(
+        x: FloatTensor<Self>,
+        output: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f32,
+        output_grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
+
+/// The values of a flex tensor, borrowed when it is contiguous.
+fn values(t: &FloatTensor<Flex>) -> std::borrow::Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("batch_norm_relu: f32 tensors").to_vec()),
+    }
+}
+
+fn rows_and_channels(t: &FloatTensor<Flex>) -> (usize, usize) {
+    let shape = t.shape();
+    assert_eq!(shape.num_dims(), 2, "batch_norm_relu takes [rows, channels]");
+    (shape[0], shape[1])
+}
+
+fn flex_tensor(values: Vec<f32>, shape: [usize; 2]) -> FloatTensor<Flex> {
+    FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
+}
+
+fn flex_vector(values: Vec<f32>) -> FloatTensor<Flex> {
+    let n = values.len();
+    FloatTensor::<Flex>::from_data(TensorData::new(values, [n]))
+}
+
+/// Compiles a kernel twice: as written, and with AVX2 (chosen at run time). The release build
+/// targets baseline x86-64, where these loops get 128-bit vectors only. No FMA: the rounding
+/// is the same in both versions.
+macro_rules! kernel {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$doc])*
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2")]
+            unsafe fn avx2($($arg: $ty),*) {
+                body($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 (checked above)
+                return unsafe { avx2($($arg),*) };
+            }
+            body($($arg),*)
+        }
+    };
+}
+
+kernel! {
+    /// Adds `x - shift` and its square, row by row, to `a` and `b` (f64).
+    fn k_shifted_sums(x: &[f32], shift: &[f32], a: &mut [f64], b: &mut [f64]) {
+        let c = shift.len();
+        for row in x.chunks_exact(c) {
+            for (((sa, sb), &v), &s) in a.iter_mut().zip(b.iter_mut()).zip(row).zip(shift) {
+                let d = (v - s) as f64;
+                *sa += d;
+                *sb += d * d;
+            }
+        }
+    }
+}
+
+kernel! {
+    /// `y = max(0, (x - mean) * scale + beta)`, row by row.
+    fn k_output(x: &[f32], y: &mut [f32], mean: &[f32], scale: &[f32], beta: &[f32]) {
+        let c = mean.len();
+        for (yr, xr) in y.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+            for ((((o, &v), &mu), &k), &b) in yr.iter_mut().zip(xr).zip(mean).zip(scale).zip(beta) {
+                *o = ((v - mu) * k + b).max(0.0);
+            }
+        }
+    }
+}
+
+kernel! {
+    /// Adds the gradient through the ReLU, `g' = g where y > 0`, and `g' * (x - mean)` to `a`
+    /// and `b` (f64).
+    fn k_grad_sums(x: &[f32], y: &[f32], g: &[f32], mean: &[f32], a: &mut [f64], b: &mut [f64]) {
+        let c = mean.len();
+        for ((xr, yr), gr) in x.chunks_exact(c).zip(y.chunks_exact(c)).zip(g.chunks_exact(c)) {
+            for (((((sa, sb), &v), &out), &gv), &mu) in a.iter_mut().zip(b.iter_mut()).zip(xr).zip(yr).zip(gr).zip(mean) {
+                let gi = if out > 0.0 { gv } else { 0.0 };
+                *sa += gi as f64;
+                *sb += (gi * (v - mu)) as f64;
+            }
+        }
+    }
+}
+
+kernel! {
+    /// `dx = k_scale * (g' - k_mean - (x - mean) * k_proj)`, row by row.
+    fn k_input_grad(
+        x: &[f32],
+        y: &[f32],
+        g: &[f32],
+        dx: &mut [f32],
+        mean: &[f32],
+        k_scale: &[f32],
+        k_mean: &[f32],
+        k_proj: &[f32],
+    ) {
+        let c = mean.len();
+        let rows = x.chunks_exact(c).zip(y.chunks_exact(c)).zip(g.chunks_exact(c)).zip(dx.chunks_exact_mut(c));
+        for (((xr, yr), gr), dr) in rows {
+            for j in 0..c {
+                let gi = if yr[j] > 0.0 { gr[j] } else { 0.0 };
+                dr[j] = k_scale[j] * (gi - k_mean[j] - (xr[j] - mean[j]) * k_proj[j]);
+            }
+        }
+    }
+}
+
+/// Per-channel f64 sums in parallel tasks of rows: `task(rows_of_x_offset, a, b)`.
+fn channel_sums<F>(len: usize, c: usize, task: F) -> (Vec<f64>, Vec<f64>)
+where
+    F: Fn(std::ops::Range<usize>, &mut [f64], &mut [f64]) + Sync,
+{
+    let chunk = ROWS_PER_TASK * c;
+    let starts: Vec<usize> = (0..len).step_by(chunk).collect();
+    let partial: Vec<(Vec<f64>, Vec<f64>)> = starts
+        .par_iter()
+        .map(|&o| {
+            let (mut a, mut b) = (vec![0f64; c], vec![0f64; c]);
+            task(o..(o + chunk).min(len), &mut a, &mut b);
+            (a, b)
+        })
+        .collect();
+    let (mut a, mut b) = (vec![0f64; c], vec![0f64; c]);
+    for (pa, pb) in partial {
+        a.iter_mut().zip(&pa).for_each(|(s, v)| *s += v);
+        b.iter_mut().zip(&pb).for_each(|(s, v)| *s += v);
+    }
+    (a, b)
+}
+
+/// The forward on host slices: output, mean, biased variance.
+pub fn forward_host(x: &[f32], c: usize, gamma: &[f32], beta: &[f32], epsilon: f32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let m = x.len() / c;
+    if m == 0 {
+        return (Vec::new(), vec![f32::NAN; c], vec![f32::NAN; c]);
+    }
+    // One pass for the statistics: sums of the deviations from the first row (close to the
+    // mean, so the variance loses nothing to cancellation) and of their squares, in f64.
+    let shift = &x[..c];
+    let (s1, s2) = channel_sums(x.len(), c, |r, a, b| k_shifted_sums(&x[r], shift, a, b));
+    let mut mean = vec![0f32; c];
+    let mut var = vec![0f32; c];
+    for j in 0..c {
+        let d = s1[j] / m as f64;
+        mean[j] = (shift[j] as f64 + d) as f32;
+        var[j] = (s2[j] / m as f64 - d * d).max(0.0) as f32;
+    }
+    let scale: Vec<f32> = (0..c).map(|j| gamma[j] / (var[j] + epsilon).sqrt()).collect();
+    let mut y = vec![0f32; x.len()];
+    let chunk = ROWS_PER_TASK * c;
+    y.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).for_each(|(yo, xi)| k_output(xi, yo, &mean, &scale, beta));
+    (y, mean, var)
+}
+
+/// The backward on host slices: the gradients of `x`, `gamma` and `beta`.
+#[allow(clippy::too_many_arguments)]
+pub fn backward_host(
+    x: &[f32],
+    y: &[f32],
+    g: &[f32],
+    c: usize,
+    gamma: &[f32],
+    mean: &[f32],
+    var: &[f32],
+    epsilon: f32,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let m = x.len() / c;
+    let inv_std: Vec<f32> = var.iter().map(|v| 1.0 / (v + epsilon).sqrt()).collect();
+    let (sum_g, sum_gx) = channel_sums(x.len(), c, |r, a, b| k_grad_sums(&x[r.clone()], &y[r.clone()], &g[r], mean, a, b));
+    let beta_grad: Vec<f32> = sum_g.iter().map(|&v| v as f32).collect();
+    let gamma_grad: Vec<f32> = (0..c).map(|j| (sum_gx[j] * inv_std[j] as f64) as f32).collect();
+    // dx = gamma / std * (g' - mean(g') - xhat * mean(g' xhat)), g' the gradient after the ReLU
+    let k_scale: Vec<f32> = (0..c).map(|j| gamma[j] * inv_std[j]).collect();
+    let k_mean: Vec<f32> = (0..c).map(|j| (sum_g[j] / m as f64) as f32).collect();
+    let k_proj: Vec<f32> = (0..c).map(|j| (sum_gx[j] / m as f64) as f32 * inv_std[j] * inv_std[j]).collect();
+    let mut dx = vec![0f32; x.len()];
+    let chunk = ROWS_PER_TASK * c;
+    dx.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).zip(y.par_chunks(chunk).zip(g.par_chunks(chunk))).for_each(
+        |((out, xs), (ys, gs))| k_input_grad(xs, ys, gs, out, mean, &k_scale, &k_mean, &k_proj),
+    );
+    (dx, gamma_grad, beta_grad)
+}
+
+impl BatchNormReluBackend for Flex {
+    fn batch_norm_relu_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (m, c) = rows_and_channels(&x);
+        let (y, mean, var) = forward_host(&values(&x), c, &values(&gamma), &values(&beta), epsilon);
+        (flex_tensor(y, [m, c]), flex_vector(mean), flex_vector(var))
+    }
+
+    fn batch_norm_relu_train_backward(
+        x: FloatTensor<Self>,
+        output: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f32,
+        output_grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (m, c) = rows_and_channels(&x);
+        let (dx, dg, db) = backward_host(
+            &values(&x),
+            &values(&output),
+            &values(&output_grad),
+            c,
+            &values(&gamma),
+            &values(&mean),
+            &values(&variance),
+            epsilon,
+        );
+        (flex_tensor(dx, [m, c]), flex_vector(dg), flex_vector(db))
+    }
+}
+
+#[derive(Debug)]
+struct BatchNormReluOp;
+
+impl<B: BatchNormReluBackend> Backward<B, 3> for BatchNormReluOp {
+    /// The forward's input, output, gamma, mean and variance, and epsilon.
+    type State = (
+        B::FloatTensorPrimitive,
+        B::FloatTensorPrimitive,
+        B::FloatTensorPrimitive,
+        B::FloatTensorPrimitive,
+        B::FloatTensorPrimitive,
+        f32,
+    );
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_x, node_gamma, node_beta] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x, y, gamma, mean, var, epsilon) = ops.state;
+        let (dx, dgamma, dbeta) = B::batch_norm_relu_train_backward(x, y, gamma, mean, var, epsilon, grad);
+        if let Some(node) = node_x {
+            grads.register::<B>(node.id, dx);
+        }
+        if let Some(node) = node_gamma {
+            grads.register::<B>(node.id, dgamma);
+        }
+        if let Some(node) = node_beta {
+            grads.register::<B>(node.id, dbeta);
+        }
+    }
+}
+
+impl<B: BatchNormReluBackend, C: CheckpointStrategy> BatchNormReluBackend for Autodiff<B, C> {
+    fn batch_norm_relu_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (xp, xn) = x.into_parts();
+        let (gp, gn) = gamma.into_parts();
+        let (bp, bn) = beta.into_parts();
+        let (y, mean, var) = B::batch_norm_relu_train(xp.clone(), gp.clone(), bp, epsilon);
+        let out = match BatchNormReluOp.prepare::<C>([xn, gn, bn]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish((xp, y.clone(), gp, mean.clone(), var.clone(), epsilon), y),
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        };
+        (out, <Self as AutodiffBackend>::from_inner(mean), <Self as AutodiffBackend>::from_inner(var))
+    }
+
+    fn batch_norm_relu_train_backward(
+        _x: FloatTensor<Self>,
+        _output: FloatTensor<Self>,
+        _gamma: FloatTensor<Self>,
+        _mean: FloatTensor<Self>,
+        _variance: FloatTensor<Self>,
+        _epsilon: f32,
+        _output_grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        unreachable!("the backward of batch_norm_relu_train runs on the inner backend")
+    }
+}
+
+/// Whether [`batch_norm_relu_train`] runs natively on `device` (flex, with or without autodiff).
+pub fn supported(device: &Device) -> bool {
+    device.clone().inner() == Device::flex()
+}
+
+/// Train-mode BatchNorm + ReLU over the rows of `x` `[rows, channels]`: the output, and the
+/// batch's mean and biased variance (`[channels]`, detached). Only where [`supported`].
+pub fn batch_norm_relu_train(x: Tensor<2>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f32) -> (Tensor<2>, Tensor<1>, Tensor<1>) {
+    let (y, mean, var) = Dispatch::batch_norm_relu_train(x.into_dispatch(), gamma.into_dispatch(), beta.into_dispatch(), epsilon);
+    (Tensor::from_dispatch(y), Tensor::<1>::from_dispatch(mean).detach(), Tensor::<1>::from_dispatch(var).detach())
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::frustum_pointnet::network::{batch_norm_relu_rows, batch_norm_rows};
+    use burn::module::Module;
+    use burn::nn::BatchNormConfig;
+    use burn::tensor::activation::relu;
+    use burn::tensor::{Device, Distribution, Tensor};
+
+    fn max_rel(a: Tensor<2>, b: Tensor<2>) -> f32 {
+        let scale: f32 = b.clone().abs().max().into_scalar();
+        let diff: f32 = (a - b).abs().max().into_scalar();
+        diff / scale.max(1e-30)
+    }
+
+    /// The fused op against the composition of tensor ops (autodiff through each of them): the
+    /// output, the gradients of the input, gamma and beta, and the running statistics, on a map
+    /// with a large mean (the one-pass variance must not cancel) and half its outputs clipped.
+    #[test]
+    fn fused_batch_norm_relu_equals_the_composition() {
+        let dev = Device::flex().autodiff();
+        // the fused path is taken here (training, autodiff, flex), so the comparison is not moot
+        assert!(super::supported(&dev));
+        let (rows, c) = (9_000, 24);
+        let x0 = Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &Device::flex()).mul_scalar(3.0).add_scalar(50.0);
+        let g0 = Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &Device::flex());
+        let gamma = Tensor::<1>::random([c], Distribution::Uniform(0.5, 1.5), &Device::flex());
+        let beta = Tensor::<1>::random([c], Distribution::Uniform(-0.3, 0.3), &Device::flex());
+        let run = |fused: bool| {
+            let mut bn = BatchNormConfig::new(c).init(&Device::flex());
+            bn.gamma = bn.gamma.map(|_| gamma.clone());
+            bn.beta = bn.beta.map(|_| beta.clone());
+            let bn = bn.fork(&dev).train();
+            let x = Tensor::<2>::from_data(x0.to_data(), &dev).require_grad();
+            let y = if fused { batch_norm_relu_rows(&bn, x.clone()) } else { relu(batch_norm_rows(&bn, x.clone())) };
+            let grads = (y.clone() * Tensor::<2>::from_data(g0.to_data(), &dev)).sum().backward();
+            let gx = x.grad(&grads).unwrap();
+            let gg = bn.gamma.grad(&grads).unwrap();
+            let gb = bn.beta.grad(&grads).unwrap();
+            let rm = bn.running_mean.value().inner();
+            let rv = bn.running_var.value().inner();
+            (y.inner(), gx, gg.unsqueeze_dim::<2>(0), gb.unsqueeze_dim::<2>(0), rm.unsqueeze_dim::<2>(0), rv.unsqueeze_dim::<2>(0))
+        };
+        let f = run(true);
+        let r = run(false);
+        let clipped: f32 = f.0.clone().equal_elem(0.0).float().mean().into_scalar();
+        assert!((0.3..0.7).contains(&clipped), "share of clipped outputs {clipped}");
+        for (name, a, b, tol) in [
+            ("output", f.0, r.0, 1e-5),
+            ("input gradient", f.1, r.1, 1e-4),
+            ("gamma gradient", f.2, r.2, 1e-4),
+            ("beta gradient", f.3, r.3, 1e-5),
+            ("running mean", f.4, r.4, 1e-6),
+            ("running variance", f.5, r.5, 1e-4),
+        ] {
+            let e = max_rel(a, b);
+            assert!(e <= tol, "{name}: relative difference {e:e}");
+        }
+    }
+}
