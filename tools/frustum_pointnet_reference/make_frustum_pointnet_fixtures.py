@@ -12,9 +12,10 @@ from the release's model config on the CPU, with mmcv-lite and the stand-in
                              two np.random.choice draws recorded and every
                              intermediate
   train_release.safetensors  five training steps of the release's loss()
-                             (AdamW, grad clip 10), per-step draws and losses,
-                             the final state_dict; the first step's losses and
-                             gradient norms under the fixed loss
+                             (AdamW, grad clip 10, the release's warm-up
+                             schedule), per-step rates, draws and losses, the
+                             final state_dict; the same five steps under the
+                             fixed loss; the first step's gradient norms
   manifest.json              frames, objects, seeds, versions, shapes, sha256
 
 Run by a maintainer, not by CI (see README.md beside this file):
@@ -633,7 +634,11 @@ def pick_train_batch(frustums):
     return sorted(out)
 
 
-def train_steps(model, cfg, frustums, seed):
+def train_steps(model, cfg, frustums, seed, fixed=False):
+    """TRAIN_STEPS optimizer steps from the model's current weights; with
+    `fixed`, under fixed_loss() instead of the release's loss(), and every key
+    prefixed 'fixed.'."""
+    import types
     from mmengine.optim import build_optim_wrapper
     model.train()
     for mod in model.modules():
@@ -642,33 +647,52 @@ def train_steps(model, cfg, frustums, seed):
     ow = build_optim_wrapper(model, cfg.optim_wrapper)
     opt = ow.optimizer
     assert type(opt) is torch.optim.AdamW
+    # The release's schedule from its config, built by mmengine: the iteration-based warm-up
+    # (LinearLR from 0.001x) steps after every optimizer step, as mmengine's
+    # ParamSchedulerHook.after_train_iter does; the plateau scheduler is by epoch and does
+    # not act within these steps.
+    from mmengine.registry import PARAM_SCHEDULERS
+    import copy
+    schedulers = [PARAM_SCHEDULERS.build(sc, default_args=dict(optimizer=ow, epoch_length=1000))
+                  for sc in copy.deepcopy(cfg.param_scheduler)]
     clip = dict(cfg.optim_wrapper.clip_grad)
     inputs, samples = make_samples(frustums, with_gt=True)
     steps = []
     tensors = {}
     for s in range(1, TRAIN_STEPS + 1):
+        lr = opt.param_groups[0]['lr']
         draw_seed = seed + 1000 + s
-        t, losses = run_forward(model, frustums, inputs, samples, draw_seed,
-                                'loss')
+        release_loss = model.loss
+        if fixed:
+            model.loss = types.MethodType(fixed_loss, model)
+        try:
+            t, losses = run_forward(model, frustums, inputs, samples,
+                                    draw_seed, 'loss')
+        finally:
+            model.loss = release_loss
         assert list(losses) == LOSS_NAMES, list(losses)
         total, log_vars = model.parse_losses(losses)  # mmengine's sum
         opt.zero_grad()
         total.backward()
         params = [p for p in model.parameters()
                   if p.requires_grad and p.grad is not None]
-        if s == 1:
+        if s == 1 and not fixed:
             # per-parameter gradient norms of the first step (before clipping)
             for k, prm in model.named_parameters():
                 if prm.grad is not None:
                     tensors[f'step1.grad_norm.{k}'] = prm.grad.detach().norm().reshape(1)
         gnorm = torch.nn.utils.clip_grad_norm_(params, **clip)
         opt.step()
-        p = f'step{s}.'
+        for sc in schedulers:
+            if not sc.by_epoch:
+                sc.step()
+        p = f'fixed.step{s}.' if fixed else f'step{s}.'
+        tensors[p + 'lr'] = torch.tensor([lr], dtype=torch.float64)
         for k in ('sampled_indices', 'points', 'seg_choice',
                   'num_seg_points', 'mask', 'seg_logits', 'seg_center',
                   'tnet_center', 'outputs'):
             tensors[p + k] = t[k]
-        if s == 1:
+        if s == 1 and not fixed:
             # the box net's inputs, sampling and features of the first step (training mode),
             # to tell a discrete divergence from a numerical one
             for k in ('box_input', 'box_sa_indices.1', 'box_sa_indices.2', 'box_features', 'fc.0'):
@@ -677,13 +701,13 @@ def train_steps(model, cfg, frustums, seed):
             tensors[p + k] = losses[k].detach().reshape(1)
         tensors[p + 'loss_total'] = total.detach().reshape(1)
         tensors[p + 'grad_norm'] = gnorm.detach().reshape(1)
-        steps.append(dict(step=s, draw_seed=draw_seed,
+        steps.append(dict(step=s, draw_seed=draw_seed, lr=lr,
                           num_seg_points=int(t['num_seg_points'][0]),
                           losses={k: float(losses[k]) for k in LOSS_NAMES},
                           loss_total=float(total), grad_norm=float(gnorm),
                           draw_lengths=[len(d) for d in t['draws']]))
     for k, v in model.state_dict().items():
-        tensors['final.' + k] = v.detach().clone()
+        tensors[('fixed.final.' if fixed else 'final.') + k] = v.detach().clone()
     opt_info = dict(type='AdamW', **{k: v for k, v in opt.defaults.items()
                                      if isinstance(v, (int, float, tuple,
                                                        bool, type(None)))},
@@ -888,6 +912,9 @@ def main():
         model.load_state_dict(init_sd)
         ts, steps, opt_info = train_steps(model, cfg, tb, args.seed)
         ts.update(fixed)
+        model.load_state_dict(init_sd)
+        fts, fixed_steps, _ = train_steps(model, cfg, tb, args.seed, fixed=True)
+        ts.update(fts)
         for j, f in enumerate(tb):
             ts[f'raw_points.{j}'] = torch.from_numpy(f['points'])
             ts[f'pts_semantic_mask.{j}'] = torch.from_numpy(
@@ -917,11 +944,15 @@ def main():
             "LossKind::Fixed written from its specification; no optimizer "
             "step)",
             optimizer=opt_info,
-            lr_schedule='none (constant lr; the release config warms up '
-            'linearly from 0.001x over 1000 iterations, not applied here)',
+            lr_schedule="the release config's param_scheduler built by mmengine "
+            "(LinearLR from 0.001x over 1000 iterations, stepped after each "
+            "optimizer step; ReduceOnPlateauLR by epoch, inactive here); "
+            "step{k}.lr is the rate step k used",
             step_order='zero_grad, backward(total), clip_grad_norm_(params '
             'with grad, max_norm 10, norm_type 2), AdamW step',
-            steps=steps, shapes=describe(ts))
+            fixed_loss_steps="fixed.step{k}.* and fixed.final.*: the same steps "
+            "under fixed_loss()",
+            steps=steps, fixed_steps_record=fixed_steps, shapes=describe(ts))
 
     import mmcv
     import mmdet

@@ -45,13 +45,15 @@ impl Schedule {
         (c.base_lr * c.factor.powi(self.reductions as i32)).max(c.min_lr.min(c.base_lr))
     }
 
-    /// The rate of iteration `iter` (0-based).
+    /// The rate of iteration `iter` (0-based). mmengine's `LinearLR` over `[0, warmup_iters)`
+    /// reaches the full rate at its LAST iteration (`total_iters = end - begin - 1`): the
+    /// factor of iteration k is `start + (1 - start) * k / (warmup_iters - 1)`.
     pub fn lr(&self, iter: u64) -> f64 {
         let c = &self.config;
-        if iter >= c.warmup_iters {
+        if c.warmup_iters <= 1 || iter + 1 >= c.warmup_iters {
             return self.plateau_lr();
         }
-        let t = iter as f64 / c.warmup_iters as f64;
+        let t = iter as f64 / (c.warmup_iters - 1) as f64;
         self.plateau_lr() * (c.warmup_start + (1.0 - c.warmup_start) * t)
     }
 
@@ -90,8 +92,12 @@ mod tests {
     #[test]
     fn warm_up_is_linear_from_the_start_factor() {
         let s = Schedule::new(ScheduleConfig::default());
-        assert!((s.lr(0) - 5e-7).abs() < 1e-15);
-        assert!((s.lr(500) - 5e-4 * (0.001 + 0.999 * 0.5)).abs() < 1e-12);
+        // mmengine's rates (LinearLR start_factor 0.001, end 1000): 5e-7 * (k + 1)
+        for (k, lr) in [(0, 5e-7), (1, 1e-6), (2, 1.5e-6), (3, 2.0000000000000003e-6), (4, 2.5000000000000006e-6)] {
+            assert!((s.lr(k) - lr).abs() <= 1e-15 * lr, "iteration {k}: {} vs mmengine's {lr}", s.lr(k));
+        }
+        assert!((s.lr(998) - 4.995e-4).abs() < 1e-15);
+        assert_eq!(s.lr(999), 5e-4);
         assert_eq!(s.lr(1000), 5e-4);
         assert_eq!(s.lr(50_000), 5e-4);
     }

@@ -1,7 +1,8 @@
 //! TRAINING parity with the release: from the same initial weights, on the same fixed batch of 8
 //! real frustums (dropout off, the reference's point draws replayed), with the release's loss
-//! unchanged and with the fixed loss, a training step gives PyTorch's forward, loss terms and
-//! gradients
+//! unchanged and with the fixed loss, the first step gives PyTorch's forward, loss terms and
+//! gradients, and five steps at the release's warm-up rates give its losses at every step, its
+//! update of the weights and its BatchNorm statistics
 //! (tests/fixtures/frustum_pointnet/train_release.safetensors, written by
 //! tools/frustum_pointnet_reference/make_frustum_pointnet_fixtures.py). On Burn's CPU backend.
 
@@ -49,17 +50,13 @@ fn cancelled_by_batch_norm(key: &str) -> bool {
     conv_bias_before_bn || tnet || fc
 }
 
-/// The first training step against the release's: the training-mode forward and all eight loss
-/// terms within the issue's 1e-4, and every gradient. What is NOT claimed: the issue asks for
-/// five steps and the weights after them; see the note below.
+/// The first training step against the release's: the training-mode forward, all eight loss
+/// terms, and every parameter's gradient norm (the five-step check below sees gradients only
+/// through the updates AdamW makes of them).
 ///
-/// Measured (this machine, flex): loss terms within 2e-6 of PyTorch's; gradients within 2e-3
-/// relative per parameter (the worst is the box net's first conv); the global norm within 7e-4.
-/// From step 2 the runs part: AdamW's first update is lr * sign(g) for EVERY element, so each
-/// element whose gradient is at rounding level (the biases below, and small real ones) moves by
-/// +-lr in a direction set by rounding; at step 2 the losses still agree to 1e-4 in total (3.6e-5)
-/// but not per term (size residual 1.4e-3), and at step 3 the segmentation masks differ, so the
-/// reference's draws cannot be replayed any more.
+/// Measured (this machine, flex): loss terms within 1.3e-6 of PyTorch's; gradients within 7e-4
+/// relative per parameter (the worst a BatchNorm weight of the first set abstraction); the
+/// global norm within 1.3e-5.
 #[test]
 fn the_first_adamw_step_matches_the_release() {
     first_step(LossKind::Release, "step1");
@@ -154,4 +151,133 @@ fn the_fixed_loss_wraps_the_heading_target() {
     assert!(res_r[0] > 20.0, "{res_r:?}");
     assert!(res_f[0].abs() < 1.0, "{res_f:?}");
     assert!(res_f.iter().all(|v| v.abs() <= 12.0 + 1e-4), "{res_f:?}");
+}
+
+/// Five AdamW steps in lockstep with the release, as the release trains: its warm-up schedule
+/// (mmengine's LinearLR from 0.001x, so the steps use 5e-7 .. 2.5e-6; the fixture records each
+/// rate, and ours must be the same), the same batch, and each step's point draws replayed.
+///
+/// Why the check is stated this way (measured in PyTorch alone, float32 against float64 and
+/// against a reordered batch; see tools/frustum_pointnet_reference/README.md):
+/// - losses: two correct f32 runs agree to 2.6e-6 on every term at every step, while training
+///   moves the terms by 1e-4 at step 2 and 1e-2 at step 3, so the bar is 2e-5 (the issue's 1e-4
+///   would barely see the first update);
+/// - the weights themselves move by only 4e-5 in five warm-up steps, so a check of their values
+///   cannot fail; the UPDATE (w5 - w0) is what training computed, and two correct f32 runs
+///   agree on it to 2.8e-3 (L2 over the parameters with a gradient), an untrained model is 1.0
+///   off and a rate off by one iteration 0.44: the bar is 1e-2, and 0.25 per tensor;
+/// - the biases that feed a BatchNorm on batch statistics have an exact gradient of zero; they
+///   move by rounding noise (by at most the summed rates), in PyTorch as here;
+/// - the BatchNorm running statistics move by 3e-3 .. 0.26 and must agree to 1e-5 of their size.
+/// At a constant rate of 5e-4 (not the release's) the same f32-vs-f32 comparison parts at step
+/// 3 (single terms 1e-1 off, mask points flip): that is not a check two implementations can pass.
+#[test]
+fn five_adamw_steps_match_the_release() {
+    five_steps(LossKind::Release, "");
+}
+
+/// The same five steps under the fixed loss, against the generator's PyTorch implementation.
+#[test]
+fn five_steps_of_the_fixed_loss_match_pytorch() {
+    five_steps(LossKind::Fixed, "fixed.");
+}
+
+/// The checkpoint's tensors (release names, PyTorch layouts) of `net`.
+fn release_tensors(net: &FrustumPointNetNet) -> std::collections::BTreeMap<String, St> {
+    let bytes = train::checkpoint::to_bytes(net, None, &serde_json::json!({})).expect("checkpoint bytes");
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("w.safetensors");
+    std::fs::write(&p, bytes).unwrap();
+    read_safetensors(&p)
+}
+
+fn five_steps(kind: LossKind, prefix: &str) {
+    const LOSS_TOL: f64 = 2e-5;
+    const UPDATE_TOL: f64 = 1e-2;
+    const UPDATE_TENSOR_TOL: f64 = 0.25;
+    const BN_STATS_TOL: f64 = 1e-5;
+    let t = read_safetensors(&dir().join("train_release.safetensors"));
+    let cfg = release_config();
+    let b = t["one_hot"].shape[0];
+    let raw: Vec<Vec<[f32; 5]>> = (0..b)
+        .map(|j| t[&format!("raw_points.{j}")].to_f32().chunks_exact(5).map(|c| [c[0], c[1], c[2], c[3], c[4]]).collect())
+        .collect();
+    let masks: Vec<Vec<i64>> = (0..b).map(|j| t[&format!("pts_semantic_mask.{j}")].to_i64()).collect();
+    let one_hot: Vec<[f32; 3]> = t["one_hot"].to_f32().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let boxes: Vec<[f32; 7]> = t["gt_bboxes_3d"].to_f32().chunks_exact(7).map(|c| c.try_into().unwrap()).collect();
+    let labels: Vec<usize> = t["gt_labels_3d"].to_i64().iter().map(|&v| v as usize).collect();
+    let frustums: Vec<&[[f32; 5]]> = raw.iter().map(|v| v.as_slice()).collect();
+
+    let net0 = initial_net(&cfg);
+    let w0 = release_tensors(&net0);
+    let mut trainer = Trainer::new(cfg.clone(), net0, OptimConfig::default(), &Device::flex());
+    let schedule = train::schedule::Schedule::new(train::schedule::ScheduleConfig::default());
+    let mut lr_sum = 0.0;
+    for s in 1..=5u64 {
+        let k = |name: &str| format!("{prefix}step{s}.{name}");
+        // the fixture stores the rate in f32; the step takes ours, in f64 as PyTorch's
+        let recorded = t[&k("lr")].to_f64()[0];
+        let lr = schedule.lr(s - 1);
+        assert!((lr - recorded).abs() <= 1e-7 * recorded, "step {s}: our warm-up rate {lr:e}, the release's {recorded:e}");
+        lr_sum += lr;
+        let initial = rows_u32(&t[&k("sampled_indices")]);
+        let mut draws = ReplayDraws { initial: initial.clone(), object: rows_u32(&t[&k("seg_choice")]) };
+        let batch = Batch::draw(&frustums, one_hot.clone(), cfg.max_points, &mut draws).unwrap();
+        let seg: Vec<u8> =
+            initial.iter().enumerate().flat_map(|(j, idx)| idx.iter().map(|&i| masks[j][i as usize] as u8).collect::<Vec<_>>()).collect();
+        let targets = Targets { seg, boxes: boxes.clone(), labels: labels.clone() };
+        let r = trainer.step(&batch, &targets, kind, lr, &mut draws, &CpuSamplingOps).expect("step");
+        assert_eq!(r.forward.s, t[&k("num_seg_points")].to_i64()[0] as usize, "step {s}: points drawn for the box net");
+        let theirs_mask: Vec<bool> = t[&k("mask")].to_i64().iter().map(|&v| v > 0).collect();
+        assert!(r.forward.mask == theirs_mask, "step {s}: the segmentation masks differ");
+        for (name, ours) in r.terms.iter().chain(std::iter::once(&("loss_total", r.total))) {
+            let theirs = t[&k(name)].to_f32()[0];
+            let rel = ((*ours - theirs) as f64).abs() / (theirs as f64).abs().max(1e-12);
+            eprintln!("step {s} lr {lr:.2e} {name}: ours {ours:.6} pytorch {theirs:.6} rel {rel:.2e}");
+            assert!(rel <= LOSS_TOL, "step {s}, {name}: ours {ours}, PyTorch {theirs} (rel {rel:.2e})");
+        }
+    }
+
+    // after the fifth step: the update, and the BatchNorm statistics
+    let w5 = release_tensors(trainer.net());
+    let (mut num, mut den) = (0f64, 0f64);
+    let mut worst = (0f64, String::new());
+    let (mut updated, mut stats, mut noise) = (0, 0, 0);
+    for (key, ours) in &w5 {
+        let Some(theirs) = t.get(&format!("{prefix}final.{key}")) else { panic!("{key}: not in PyTorch's final state") };
+        let (a, b, z) = (ours.to_f32(), theirs.to_f32(), w0[key].to_f32());
+        if key.ends_with("running_mean") || key.ends_with("running_var") {
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
+            let diff = a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) as f64;
+            assert!(diff <= BN_STATS_TOL * scale, "{key}: BatchNorm statistic {:.2e} off (relative)", diff / scale);
+            stats += 1;
+        } else if cancelled_by_batch_norm(key) {
+            // moved by rounding noise only, by at most lr per step
+            let moved = a.iter().zip(&z).fold(0f64, |m, (x, y)| m.max((x - y).abs() as f64));
+            assert!(moved <= 1.01 * lr_sum, "{key}: a bias whose gradient is zero moved by {moved:e}");
+            noise += 1;
+        } else {
+            let (mut n, mut d) = (0f64, 0f64);
+            for ((x, y), w) in a.iter().zip(&b).zip(&z) {
+                let (du, dt) = ((x - w) as f64, (y - w) as f64);
+                n += (du - dt) * (du - dt);
+                d += dt * dt;
+            }
+            let rel = (n / d.max(1e-300)).sqrt();
+            if rel > worst.0 {
+                worst = (rel, key.clone());
+            }
+            assert!(rel <= UPDATE_TENSOR_TOL, "{key}: update {rel:.2e} off (relative L2)");
+            num += n;
+            den += d;
+            updated += 1;
+        }
+    }
+    let rel = (num / den).sqrt();
+    eprintln!(
+        "after 5 steps: update of {updated} tensors within {rel:.2e} (L2; worst tensor {:.2e}, {}); {stats} BatchNorm statistics; {noise} zero-gradient biases",
+        worst.0, worst.1
+    );
+    assert!(rel <= UPDATE_TOL, "the five steps' update differs from PyTorch's by {rel:.2e} (relative L2)");
+    assert!(updated > 100 && stats > 50 && noise > 20, "{updated} updated, {stats} statistics, {noise} biases");
 }
