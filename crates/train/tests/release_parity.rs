@@ -69,30 +69,59 @@ fn the_first_step_of_the_fixed_loss_matches_pytorch() {
     first_step(LossKind::Fixed, "fixed_step1");
 }
 
+/// The fixture's batch: its frustums and targets, as the trainer takes them.
+struct FixtureBatch {
+    raw: Vec<Vec<[f32; 5]>>,
+    masks: Vec<Vec<i64>>,
+    one_hot: Vec<[f32; 3]>,
+    boxes: Vec<[f32; 7]>,
+    labels: Vec<usize>,
+}
+
+impl FixtureBatch {
+    fn read(t: &std::collections::BTreeMap<String, St>) -> Self {
+        let b = t["one_hot"].shape[0];
+        FixtureBatch {
+            raw: (0..b)
+                .map(|j| t[&format!("raw_points.{j}")].to_f32().chunks_exact(5).map(|c| [c[0], c[1], c[2], c[3], c[4]]).collect())
+                .collect(),
+            masks: (0..b).map(|j| t[&format!("pts_semantic_mask.{j}")].to_i64()).collect(),
+            one_hot: t["one_hot"].to_f32().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            boxes: t["gt_bboxes_3d"].to_f32().chunks_exact(7).map(|c| c.try_into().unwrap()).collect(),
+            labels: t["gt_labels_3d"].to_i64().iter().map(|&v| v as usize).collect(),
+        }
+    }
+
+    /// One step's batch, targets and draws, replaying the reference's draws under `key(name)`.
+    fn step(
+        &self,
+        t: &std::collections::BTreeMap<String, St>,
+        cfg: &FrustumPointNetConfig,
+        key: impl Fn(&str) -> String,
+    ) -> (Batch, Targets, ReplayDraws) {
+        let frustums: Vec<&[[f32; 5]]> = self.raw.iter().map(|v| v.as_slice()).collect();
+        let initial = rows_u32(&t[&key("sampled_indices")]);
+        let mut draws = ReplayDraws { initial: initial.clone(), object: rows_u32(&t[&key("seg_choice")]) };
+        let batch = Batch::draw(&frustums, self.one_hot.clone(), cfg.max_points, &mut draws).unwrap();
+        let seg: Vec<u8> = initial
+            .iter()
+            .enumerate()
+            .flat_map(|(j, idx)| idx.iter().map(|&k| self.masks[j][k as usize] as u8).collect::<Vec<_>>())
+            .collect();
+        (batch, Targets { seg, boxes: self.boxes.clone(), labels: self.labels.clone() }, draws)
+    }
+}
+
 fn first_step(kind: LossKind, prefix: &str) {
     let t = read_safetensors(&dir().join("train_release.safetensors"));
     let cfg = release_config();
-    let b = t["one_hot"].shape[0];
-    let raw: Vec<Vec<[f32; 5]>> = (0..b)
-        .map(|j| t[&format!("raw_points.{j}")].to_f32().chunks_exact(5).map(|c| [c[0], c[1], c[2], c[3], c[4]]).collect())
-        .collect();
-    let masks: Vec<Vec<i64>> = (0..b).map(|j| t[&format!("pts_semantic_mask.{j}")].to_i64()).collect();
-    let one_hot: Vec<[f32; 3]> = t["one_hot"].to_f32().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    let boxes: Vec<[f32; 7]> = t["gt_bboxes_3d"].to_f32().chunks_exact(7).map(|c| c.try_into().unwrap()).collect();
-    let labels: Vec<usize> = t["gt_labels_3d"].to_i64().iter().map(|&v| v as usize).collect();
-    let frustums: Vec<&[[f32; 5]]> = raw.iter().map(|v| v.as_slice()).collect();
-
+    let fb = FixtureBatch::read(&t);
     let mut trainer = Trainer::new(cfg.clone(), initial_net(&cfg), OptimConfig::default(), &Device::flex());
     trainer.record_grad_norms = true;
     // the draws (and so the forward) are the release's first step's in both cases
     let d = |k: &str| format!("step1.{k}");
     let p = |k: &str| format!("{prefix}.{k}");
-    let initial = rows_u32(&t[&d("sampled_indices")]);
-    let mut draws = ReplayDraws { initial: initial.clone(), object: rows_u32(&t[&d("seg_choice")]) };
-    let batch = Batch::draw(&frustums, one_hot.clone(), cfg.max_points, &mut draws).unwrap();
-    let seg: Vec<u8> =
-        initial.iter().enumerate().flat_map(|(j, idx)| idx.iter().map(|&k| masks[j][k as usize] as u8).collect::<Vec<_>>()).collect();
-    let targets = Targets { seg, boxes, labels };
+    let (batch, targets, mut draws) = fb.step(&t, &cfg, &d);
     let r = trainer.step(&batch, &targets, kind, 5e-4, &mut draws, &CpuSamplingOps).expect("step");
 
     // the training-mode forward (BatchNorm on batch statistics)
@@ -198,15 +227,7 @@ fn five_steps(kind: LossKind, prefix: &str) {
     const BN_STATS_TOL: f64 = 1e-5;
     let t = read_safetensors(&dir().join("train_release.safetensors"));
     let cfg = release_config();
-    let b = t["one_hot"].shape[0];
-    let raw: Vec<Vec<[f32; 5]>> = (0..b)
-        .map(|j| t[&format!("raw_points.{j}")].to_f32().chunks_exact(5).map(|c| [c[0], c[1], c[2], c[3], c[4]]).collect())
-        .collect();
-    let masks: Vec<Vec<i64>> = (0..b).map(|j| t[&format!("pts_semantic_mask.{j}")].to_i64()).collect();
-    let one_hot: Vec<[f32; 3]> = t["one_hot"].to_f32().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    let boxes: Vec<[f32; 7]> = t["gt_bboxes_3d"].to_f32().chunks_exact(7).map(|c| c.try_into().unwrap()).collect();
-    let labels: Vec<usize> = t["gt_labels_3d"].to_i64().iter().map(|&v| v as usize).collect();
-    let frustums: Vec<&[[f32; 5]]> = raw.iter().map(|v| v.as_slice()).collect();
+    let fb = FixtureBatch::read(&t);
 
     let net0 = initial_net(&cfg);
     let w0 = release_tensors(&net0);
@@ -220,12 +241,7 @@ fn five_steps(kind: LossKind, prefix: &str) {
         let lr = schedule.lr(s - 1);
         assert!((lr - recorded).abs() <= 1e-7 * recorded, "step {s}: our warm-up rate {lr:e}, the release's {recorded:e}");
         lr_sum += lr;
-        let initial = rows_u32(&t[&k("sampled_indices")]);
-        let mut draws = ReplayDraws { initial: initial.clone(), object: rows_u32(&t[&k("seg_choice")]) };
-        let batch = Batch::draw(&frustums, one_hot.clone(), cfg.max_points, &mut draws).unwrap();
-        let seg: Vec<u8> =
-            initial.iter().enumerate().flat_map(|(j, idx)| idx.iter().map(|&i| masks[j][i as usize] as u8).collect::<Vec<_>>()).collect();
-        let targets = Targets { seg, boxes: boxes.clone(), labels: labels.clone() };
+        let (batch, targets, mut draws) = fb.step(&t, &cfg, &k);
         let r = trainer.step(&batch, &targets, kind, lr, &mut draws, &CpuSamplingOps).expect("step");
         assert_eq!(r.forward.s, t[&k("num_seg_points")].to_i64()[0] as usize, "step {s}: points drawn for the box net");
         let theirs_mask: Vec<bool> = t[&k("mask")].to_i64().iter().map(|&v| v > 0).collect();
