@@ -8,7 +8,7 @@
 //! (the two per-channel sums, then the input gradient), with f64 accumulators as PyTorch's CPU
 //! kernels use. Burn's own `batch_norm_train` is one autodiff node too, but flex runs its
 //! default body (strided copies and a pass per primitive op), which measured slower than the
-//! composition (`cargo bench --bench batch_norm`).
+//! composition (`cargo bench --workspace --bench batch_norm`).
 //!
 //! The op is a Burn backend extension on flex and on autodiff-over-flex; other devices keep the
 //! composition in [`crate::frustum_pointnet::network::batch_norm_rows`].
