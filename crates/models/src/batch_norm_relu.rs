@@ -350,7 +350,7 @@ pub fn batch_norm_relu_train(x: Tensor<2>, gamma: Tensor<1>, beta: Tensor<1>, ep
 
 #[cfg(test)]
 mod tests {
-    use crate::frustum_pointnet::network::{batch_norm_relu_rows, batch_norm_rows};
+    use crate::frustum_pointnet::network::{batch_norm_relu_chunks, batch_norm_relu_rows, batch_norm_rows};
     use burn::module::Module;
     use burn::nn::BatchNormConfig;
     use burn::tensor::activation::relu;
@@ -401,6 +401,60 @@ mod tests {
             ("beta gradient", f.3, r.3, 1e-5),
             ("running mean", f.4, r.4, 1e-6),
             ("running variance", f.5, r.5, 1e-4),
+        ] {
+            let e = max_rel(a, b);
+            assert!(e <= tol, "{name}: relative difference {e:e}");
+        }
+    }
+
+    /// The chunked form (a map too large for one GPU buffer, in row chunks sharing the whole
+    /// map's statistics) against the composition over the concatenated map: output, gradients
+    /// and running statistics.
+    #[test]
+    fn chunks_share_the_whole_maps_statistics() {
+        let dev = Device::flex().autodiff();
+        let (c, sizes) = (16, [3000usize, 2500, 1700]);
+        let rows: usize = sizes.iter().sum();
+        let x0 = Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &Device::flex()).mul_scalar(2.0).add_scalar(5.0);
+        let g0 = Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &Device::flex());
+        let gamma = Tensor::<1>::random([c], Distribution::Uniform(0.5, 1.5), &Device::flex());
+        let beta = Tensor::<1>::random([c], Distribution::Uniform(-0.5, 0.5), &Device::flex());
+        let run = |chunked: bool| {
+            let mut bn = BatchNormConfig::new(c).init(&Device::flex());
+            bn.gamma = bn.gamma.map(|_| gamma.clone());
+            bn.beta = bn.beta.map(|_| beta.clone());
+            let bn = bn.fork(&dev).train();
+            let x = Tensor::<2>::from_data(x0.to_data(), &dev).require_grad();
+            let y = if chunked {
+                let mut parts = Vec::new();
+                let mut at = 0;
+                for &n in &sizes {
+                    parts.push(x.clone().narrow(0, at, n));
+                    at += n;
+                }
+                let ys = batch_norm_relu_chunks(&bn, parts);
+                assert_eq!(ys.len(), sizes.len());
+                Tensor::cat(ys, 0)
+            } else {
+                relu(batch_norm_rows(&bn, x.clone()))
+            };
+            let grads = (y.clone() * Tensor::<2>::from_data(g0.to_data(), &dev)).sum().backward();
+            let gx = x.grad(&grads).unwrap();
+            let gg = bn.gamma.grad(&grads).unwrap().unsqueeze_dim::<2>(0);
+            let gb = bn.beta.grad(&grads).unwrap().unsqueeze_dim::<2>(0);
+            let rm = bn.running_mean.value().inner().unsqueeze_dim::<2>(0);
+            let rv = bn.running_var.value().inner().unsqueeze_dim::<2>(0);
+            (y.inner(), gx, gg, gb, rm, rv)
+        };
+        let f = run(true);
+        let r = run(false);
+        for (name, a, b, tol) in [
+            ("output", f.0, r.0, 1e-5),
+            ("input gradient", f.1, r.1, 1e-4),
+            ("gamma gradient", f.2, r.2, 1e-4),
+            ("beta gradient", f.3, r.3, 1e-5),
+            ("running mean", f.4, r.4, 1e-6),
+            ("running variance", f.5, r.5, 1e-5),
         ] {
             let e = max_rel(a, b);
             assert!(e <= tol, "{name}: relative difference {e:e}");

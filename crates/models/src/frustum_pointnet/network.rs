@@ -115,9 +115,14 @@ impl ConvBn2d {
         ConvBn2d { conv: Conv2dConfig::new([cin, cout], [1, 1]).with_bias(bias).init(device), bn: bn(cout, cfg, device) }
     }
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        batch_norm_relu_rows(&self.bn, self.conv_only(x))
+    }
+
+    /// The 1x1 conv alone, before the BatchNorm.
+    fn conv_only(&self, x: Tensor<2>) -> Tensor<2> {
         let [o, i, _, _] = self.conv.weight.dims();
         let w = self.conv.weight.val().reshape([o, i]);
-        batch_norm_relu_rows(&self.bn, pointwise(x, w, self.conv.bias.as_ref().map(|b| b.val())))
+        pointwise(x, w, self.conv.bias.as_ref().map(|b| b.val()))
     }
 }
 
@@ -147,6 +152,47 @@ fn mlp(cin: usize, widths: &[usize], bias: bool, cfg: &FrustumPointNetConfig, de
             l
         })
         .collect()
+}
+
+/// Train-mode BatchNorm + ReLU of one map held in row chunks (`[rows_i, channels]` each): the
+/// statistics are the whole map's (sums over every chunk), so the result is
+/// `relu(batch_norm_rows(cat(chunks)))` chunk by chunk, without the concatenated map. On a GPU a
+/// training batch's grouped map (0.5M rows x 128 at the release's batch 32: 256 MiB) exceeds
+/// what one buffer binding may hold (128 MiB on lavapipe and wgpu's defaults), and a matmul
+/// over it more workgroups than a dispatch may have.
+pub fn batch_norm_relu_chunks(bn: &BatchNorm, ys: Vec<Tensor<2>>) -> Vec<Tensor<2>> {
+    if ys.len() == 1 {
+        return vec![batch_norm_relu_rows(bn, ys.into_iter().next().expect("one chunk"))];
+    }
+    let c = ys[0].dims()[1];
+    let m: usize = ys.iter().map(|y| y.dims()[0]).sum();
+    // per chunk, two-level sums (blocks of about sqrt(rows) rows) as batch_norm_rows
+    let sum = |ts: Vec<Tensor<2>>| -> Tensor<2> {
+        ts.into_iter()
+            .map(|t| {
+                let [r, _] = t.dims();
+                let k = block_rows(r);
+                t.reshape([r / k, k, c]).sum_dim(1).sum_dim(0).reshape([1, c])
+            })
+            .reduce(|a, b| a + b)
+            .expect("at least one chunk")
+    };
+    let mean = sum(ys.clone()).div_scalar(m as f64);
+    let centred: Vec<Tensor<2>> = ys.into_iter().map(|y| y - mean.clone()).collect();
+    let var = sum(centred.iter().map(|t| t.clone().powi_scalar(2)).collect()).div_scalar(m as f64);
+    let scale = bn.gamma.val().unsqueeze_dim::<2>(0) / var.clone().add_scalar(bn.epsilon).sqrt();
+    let beta = bn.beta.val().unsqueeze_dim::<2>(0);
+    update_running_stats(bn, mean.detach().reshape([c]), var.detach().reshape([c]), m, c);
+    centred.into_iter().map(|t| relu(t * scale.clone() + beta.clone())).collect()
+}
+
+/// `run_mlp` over a map held in row chunks, in training mode (statistics over all chunks).
+fn run_mlp_chunks(layers: &[ConvBn2d], mut xs: Vec<Tensor<2>>) -> Vec<Tensor<2>> {
+    for l in layers {
+        let ys = xs.into_iter().map(|x| l.conv_only(x)).collect();
+        xs = batch_norm_relu_chunks(&l.bn, ys);
+    }
+    xs
 }
 
 fn run_mlp(layers: &[ConvBn2d], mut x: Tensor<2>) -> Tensor<2> {
@@ -273,29 +319,42 @@ impl PointSa {
                 .ball_query(xyz, &new_xyz, batch, 0.0, scale.radius, ns)
                 .map_err(|e| sampling("ball query", e))?;
             // The grouped maps are the network's largest tensors (release: 128 centres x 128
-            // samples x 128 channels per frustum). At inference, frustums go through in chunks
-            // that keep each map under GROUP_BYTES (lavapipe binds at most 128 MiB); BatchNorm
-            // on running statistics makes that exact. Training (batch statistics) takes the
-            // whole batch at once.
+            // samples x 128 channels per frustum). They go through in chunks of frustums that
+            // keep each map under GROUP_BYTES (lavapipe binds at most 128 MiB). At inference
+            // BatchNorm on running statistics makes that exact; in training the chunks share
+            // the whole batch's statistics (`batch_norm_relu_chunks`). Training on the CPU
+            // backend (no binding limit) takes the whole batch at once, for its fused op.
             let widest = scale.mlp.iter().copied().max().unwrap_or(1).max(3 + input.feats.as_ref().map_or(0, |f| f.dims()[1]));
             let per_frustum = np * ns * widest * 4;
-            let chunk = if device.is_autodiff() { batch } else { (GROUP_BYTES / per_frustum.max(1)).clamp(1, batch) };
-            let mut pooled = Vec::new();
-            for b0 in (0..batch).step_by(chunk) {
+            let training = device.is_autodiff() && layers.first().is_some_and(|l| l.bn.training.is_enabled());
+            let chunk = if training && crate::batch_norm_relu::supported(&device) {
+                batch
+            } else {
+                (GROUP_BYTES / per_frustum.max(1)).clamp(1, batch)
+            };
+            let group = |b0: usize| -> Tensor<2> {
                 let nb = chunk.min(batch - b0);
                 let gather = rows_from(&idx[b0 * np * ns..(b0 + nb) * np * ns], np * ns, n, b0, &device);
                 // QueryAndGroup: xyz relative to the centre, then the features
                 let grouped = xyz_t.clone().select(0, gather.clone()).reshape([nb * np, ns, 3]);
                 let centres = new_xyz_t.clone().narrow(0, b0 * np, nb * np).reshape([nb * np, 1, 3]);
                 let diff = (grouped - centres).reshape([nb * np * ns, 3]);
-                let x = match &input.feats {
+                match &input.feats {
                     Some(f) => Tensor::cat(vec![diff, f.clone().select(0, gather)], 1),
                     None => diff,
-                };
-                let y = run_mlp(layers, x);
-                let c = y.dims()[1];
-                pooled.push(y.reshape([nb * np, ns, c]).max_dim(1).reshape([nb * np, c]));
-            }
+                }
+            };
+            let pool = |y: Tensor<2>| -> Tensor<2> {
+                let [r, c] = y.dims();
+                y.reshape([r / ns, ns, c]).max_dim(1).reshape([r / ns, c])
+            };
+            let starts = (0..batch).step_by(chunk);
+            let mut pooled: Vec<Tensor<2>> = if training {
+                run_mlp_chunks(layers, starts.map(group).collect()).into_iter().map(pool).collect()
+            } else {
+                // one chunk's grouped map at a time
+                starts.map(|b0| pool(run_mlp(layers, group(b0)))).collect()
+            };
             outs.push(if pooled.len() == 1 { pooled.pop().expect("one chunk") } else { Tensor::cat(pooled, 0) });
         }
         Ok(Level { n: np, xyz: Some((new_xyz, new_xyz_t)), feats: Some(Tensor::cat(outs, 1)), fps })
