@@ -352,7 +352,7 @@ pub fn batch_norm_relu_train(x: Tensor<2>, gamma: Tensor<1>, beta: Tensor<1>, ep
 mod tests {
     use crate::frustum_pointnet::network::{batch_norm_relu_chunks, batch_norm_relu_rows, batch_norm_rows};
     use burn::module::Module;
-    use burn::nn::BatchNormConfig;
+    use burn::nn::{BatchNorm, BatchNormConfig};
     use burn::tensor::activation::relu;
     use burn::tensor::{Device, Distribution, Tensor};
 
@@ -362,102 +362,93 @@ mod tests {
         diff / scale.max(1e-30)
     }
 
-    /// The fused op against the composition of tensor ops (autodiff through each of them): the
-    /// output, the gradients of the input, gamma and beta, and the running statistics, on a map
-    /// with a large mean (the one-pass variance must not cancel) and half its outputs clipped.
-    #[test]
-    fn fused_batch_norm_relu_equals_the_composition() {
-        let dev = Device::flex().autodiff();
-        // the fused path is taken here (training, autodiff, flex), so the comparison is not moot
-        assert!(super::supported(&dev));
-        let (rows, c) = (9_000, 24);
-        let x0 = Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &Device::flex()).mul_scalar(3.0).add_scalar(50.0);
-        let g0 = Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &Device::flex());
-        let gamma = Tensor::<1>::random([c], Distribution::Uniform(0.5, 1.5), &Device::flex());
-        let beta = Tensor::<1>::random([c], Distribution::Uniform(-0.3, 0.3), &Device::flex());
-        let run = |fused: bool| {
-            let mut bn = BatchNormConfig::new(c).init(&Device::flex());
-            bn.gamma = bn.gamma.map(|_| gamma.clone());
-            bn.beta = bn.beta.map(|_| beta.clone());
+    /// Random inputs of `rows` x `c` (mean `mean`), an output gradient and BatchNorm parameters;
+    /// `run` gives, for one way of computing train-mode BatchNorm + ReLU (through autodiff on
+    /// flex), the output, the input/gamma/beta gradients and the running statistics.
+    struct Case {
+        c: usize,
+        x: Tensor<2>,
+        g: Tensor<2>,
+        gamma: Tensor<1>,
+        beta: Tensor<1>,
+    }
+
+    impl Case {
+        fn new(rows: usize, c: usize, mean: f64, spread: f64) -> Self {
+            let cpu = Device::flex();
+            Case {
+                c,
+                x: Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &cpu).mul_scalar(spread).add_scalar(mean),
+                g: Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &cpu),
+                gamma: Tensor::<1>::random([c], Distribution::Uniform(0.5, 1.5), &cpu),
+                beta: Tensor::<1>::random([c], Distribution::Uniform(-0.4, 0.4), &cpu),
+            }
+        }
+
+        fn run(&self, f: impl Fn(&BatchNorm, Tensor<2>) -> Tensor<2>) -> [Tensor<2>; 6] {
+            let dev = Device::flex().autodiff();
+            let mut bn = BatchNormConfig::new(self.c).init(&Device::flex());
+            bn.gamma = bn.gamma.map(|_| self.gamma.clone());
+            bn.beta = bn.beta.map(|_| self.beta.clone());
             let bn = bn.fork(&dev).train();
-            let x = Tensor::<2>::from_data(x0.to_data(), &dev).require_grad();
-            let y = if fused { batch_norm_relu_rows(&bn, x.clone()) } else { relu(batch_norm_rows(&bn, x.clone())) };
-            let grads = (y.clone() * Tensor::<2>::from_data(g0.to_data(), &dev)).sum().backward();
-            let gx = x.grad(&grads).unwrap();
-            let gg = bn.gamma.grad(&grads).unwrap();
-            let gb = bn.beta.grad(&grads).unwrap();
-            let rm = bn.running_mean.value().inner();
-            let rv = bn.running_var.value().inner();
-            (y.inner(), gx, gg.unsqueeze_dim::<2>(0), gb.unsqueeze_dim::<2>(0), rm.unsqueeze_dim::<2>(0), rv.unsqueeze_dim::<2>(0))
-        };
-        let f = run(true);
-        let r = run(false);
-        let clipped: f32 = f.0.clone().equal_elem(0.0).float().mean().into_scalar();
-        assert!((0.3..0.7).contains(&clipped), "share of clipped outputs {clipped}");
-        for (name, a, b, tol) in [
-            ("output", f.0, r.0, 1e-5),
-            ("input gradient", f.1, r.1, 1e-4),
-            ("gamma gradient", f.2, r.2, 1e-4),
-            ("beta gradient", f.3, r.3, 1e-5),
-            ("running mean", f.4, r.4, 1e-6),
-            ("running variance", f.5, r.5, 1e-4),
-        ] {
+            let x = Tensor::<2>::from_data(self.x.to_data(), &dev).require_grad();
+            let y = f(&bn, x.clone());
+            let grads = (y.clone() * Tensor::<2>::from_data(self.g.to_data(), &dev)).sum().backward();
+            let row = |t: Tensor<1>| t.unsqueeze_dim::<2>(0);
+            [
+                y.inner(),
+                x.grad(&grads).unwrap(),
+                row(bn.gamma.grad(&grads).unwrap()),
+                row(bn.beta.grad(&grads).unwrap()),
+                row(bn.running_mean.value().inner()),
+                row(bn.running_var.value().inner()),
+            ]
+        }
+    }
+
+    /// Each of `ours` against the composition's `reference`, within its tolerance.
+    fn assert_close(ours: [Tensor<2>; 6], reference: [Tensor<2>; 6], tols: [f32; 6]) {
+        let names = ["output", "input gradient", "gamma gradient", "beta gradient", "running mean", "running variance"];
+        for (((name, a), b), tol) in names.iter().zip(ours).zip(reference).zip(tols) {
             let e = max_rel(a, b);
             assert!(e <= tol, "{name}: relative difference {e:e}");
         }
     }
 
+    fn composition(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+        relu(batch_norm_rows(bn, x))
+    }
+
+    /// The fused op against the composition of tensor ops (autodiff through each of them), on a
+    /// map with a large mean (the one-pass variance must not cancel) and half its outputs clipped.
+    #[test]
+    fn fused_batch_norm_relu_equals_the_composition() {
+        // the fused path is taken here (training, autodiff, flex), so the comparison is not moot
+        assert!(super::supported(&Device::flex().autodiff()));
+        let case = Case::new(9_000, 24, 50.0, 3.0);
+        let fused = case.run(batch_norm_relu_rows);
+        let clipped: f32 = fused[0].clone().equal_elem(0.0).float().mean().into_scalar();
+        assert!((0.3..0.7).contains(&clipped), "share of clipped outputs {clipped}");
+        assert_close(fused, case.run(composition), [1e-5, 1e-4, 1e-4, 1e-5, 1e-6, 1e-4]);
+    }
+
     /// The chunked form (a map too large for one GPU buffer, in row chunks sharing the whole
-    /// map's statistics) against the composition over the concatenated map: output, gradients
-    /// and running statistics.
+    /// map's statistics) against the composition over the concatenated map.
     #[test]
     fn chunks_share_the_whole_maps_statistics() {
-        let dev = Device::flex().autodiff();
-        let (c, sizes) = (16, [3000usize, 2500, 1700]);
-        let rows: usize = sizes.iter().sum();
-        let x0 = Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &Device::flex()).mul_scalar(2.0).add_scalar(5.0);
-        let g0 = Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &Device::flex());
-        let gamma = Tensor::<1>::random([c], Distribution::Uniform(0.5, 1.5), &Device::flex());
-        let beta = Tensor::<1>::random([c], Distribution::Uniform(-0.5, 0.5), &Device::flex());
-        let run = |chunked: bool| {
-            let mut bn = BatchNormConfig::new(c).init(&Device::flex());
-            bn.gamma = bn.gamma.map(|_| gamma.clone());
-            bn.beta = bn.beta.map(|_| beta.clone());
-            let bn = bn.fork(&dev).train();
-            let x = Tensor::<2>::from_data(x0.to_data(), &dev).require_grad();
-            let y = if chunked {
-                let mut parts = Vec::new();
-                let mut at = 0;
-                for &n in &sizes {
-                    parts.push(x.clone().narrow(0, at, n));
-                    at += n;
-                }
-                let ys = batch_norm_relu_chunks(&bn, parts);
-                assert_eq!(ys.len(), sizes.len());
-                Tensor::cat(ys, 0)
-            } else {
-                relu(batch_norm_rows(&bn, x.clone()))
-            };
-            let grads = (y.clone() * Tensor::<2>::from_data(g0.to_data(), &dev)).sum().backward();
-            let gx = x.grad(&grads).unwrap();
-            let gg = bn.gamma.grad(&grads).unwrap().unsqueeze_dim::<2>(0);
-            let gb = bn.beta.grad(&grads).unwrap().unsqueeze_dim::<2>(0);
-            let rm = bn.running_mean.value().inner().unsqueeze_dim::<2>(0);
-            let rv = bn.running_var.value().inner().unsqueeze_dim::<2>(0);
-            (y.inner(), gx, gg, gb, rm, rv)
-        };
-        let f = run(true);
-        let r = run(false);
-        for (name, a, b, tol) in [
-            ("output", f.0, r.0, 1e-5),
-            ("input gradient", f.1, r.1, 1e-4),
-            ("gamma gradient", f.2, r.2, 1e-4),
-            ("beta gradient", f.3, r.3, 1e-5),
-            ("running mean", f.4, r.4, 1e-6),
-            ("running variance", f.5, r.5, 1e-5),
-        ] {
-            let e = max_rel(a, b);
-            assert!(e <= tol, "{name}: relative difference {e:e}");
-        }
+        let sizes = [3000usize, 2500, 1700];
+        let case = Case::new(sizes.iter().sum(), 16, 5.0, 2.0);
+        let chunked = case.run(|bn, x| {
+            let mut parts = Vec::new();
+            let mut at = 0;
+            for &n in &sizes {
+                parts.push(x.clone().narrow(0, at, n));
+                at += n;
+            }
+            let ys = batch_norm_relu_chunks(bn, parts);
+            assert_eq!(ys.len(), sizes.len());
+            Tensor::cat(ys, 0)
+        });
+        assert_close(chunked, case.run(composition), [1e-5, 1e-4, 1e-4, 1e-5, 1e-6, 1e-5]);
     }
 }
