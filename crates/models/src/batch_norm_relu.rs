@@ -37,9 +37,13 @@ pub trait BatchNormReluBackend: Backend {
         beta: FloatTensor<Self>,
         epsilon: f32,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
 
-    /// The gradients of [`Self::batch_norm_relu_train`] for `x`, `gamma` and `beta`, from the
-    /// forward's input, output and statistics and the output's gradient.
+/// The backward of [`BatchNormReluBackend::batch_norm_relu_train`], on the inner backend that the
+/// autodiff node calls (never dispatched from a tensor, so not part of the extension).
+pub trait BatchNormReluBackward: Backend {
+    /// The gradients for `x`, `gamma` and `beta`, from the forward's input, output and
+    /// statistics and the output's gradient.
     fn batch_norm_relu_train_backward(
         x: FloatTensor<Self>,
         output: FloatTensor<Self>,
@@ -249,7 +253,9 @@ impl BatchNormReluBackend for Flex {
         let (y, mean, var) = forward_host(&values(&x), c, &values(&gamma), &values(&beta), epsilon);
         (flex_tensor(y, [m, c]), flex_vector(mean), flex_vector(var))
     }
+}
 
+impl BatchNormReluBackward for Flex {
     fn batch_norm_relu_train_backward(
         x: FloatTensor<Self>,
         output: FloatTensor<Self>,
@@ -277,7 +283,7 @@ impl BatchNormReluBackend for Flex {
 #[derive(Debug)]
 struct BatchNormReluOp;
 
-impl<B: BatchNormReluBackend> Backward<B, 3> for BatchNormReluOp {
+impl<B: BatchNormReluBackend + BatchNormReluBackward> Backward<B, 3> for BatchNormReluOp {
     /// The forward's input, output, gamma, mean and variance, and epsilon.
     type State = (
         B::FloatTensorPrimitive,
@@ -305,7 +311,7 @@ impl<B: BatchNormReluBackend> Backward<B, 3> for BatchNormReluOp {
     }
 }
 
-impl<B: BatchNormReluBackend, C: CheckpointStrategy> BatchNormReluBackend for Autodiff<B, C> {
+impl<B: BatchNormReluBackend + BatchNormReluBackward, C: CheckpointStrategy> BatchNormReluBackend for Autodiff<B, C> {
     fn batch_norm_relu_train(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
@@ -321,18 +327,6 @@ impl<B: BatchNormReluBackend, C: CheckpointStrategy> BatchNormReluBackend for Au
             OpsKind::UnTracked(prep) => prep.finish(y),
         };
         (out, <Self as AutodiffBackend>::from_inner(mean), <Self as AutodiffBackend>::from_inner(var))
-    }
-
-    fn batch_norm_relu_train_backward(
-        _x: FloatTensor<Self>,
-        _output: FloatTensor<Self>,
-        _gamma: FloatTensor<Self>,
-        _mean: FloatTensor<Self>,
-        _variance: FloatTensor<Self>,
-        _epsilon: f32,
-        _output_grad: FloatTensor<Self>,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        unreachable!("the backward of batch_norm_relu_train runs on the inner backend")
     }
 }
 
