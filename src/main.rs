@@ -55,6 +55,14 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    // A fixed mmap threshold: glibc otherwise raises it (up to 32 MiB) each time a large block
+    // is freed, so that over the first frames ever more of the networks' buffers move from
+    // mmap into the heap, and a long run's memory steps up for a while before it is flat.
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets an allocator parameter; called before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+    }
     panics::install();
     let cli = Cli::parse();
     let res = match cli.command {

@@ -198,7 +198,7 @@ fn memory_stays_flat_over_100_frames() {
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["detected"], 110, "{summary}");
     let (a, b) = (summary["rss_mb"]["after_10_frames"].as_f64().unwrap(), summary["rss_mb"]["after_100_frames"].as_f64().unwrap());
-    eprintln!("resident memory after 10 frames {a:.1} MB, after 100 {b:.1} MB");
+    eprintln!("resident memory after 10 frames {a:.1} MB, after 100 {b:.1} MB; every 10: {}", summary["rss_mb"]["every_10_frames"]);
     assert!((b - a).abs() <= 0.05 * a, "resident memory grew from {a:.1} MB after 10 frames to {b:.1} MB after 100");
 }
 

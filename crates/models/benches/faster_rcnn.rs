@@ -9,13 +9,16 @@
 //!
 //! Weights: `HLCF_FRCNN_WEIGHTS=<file.safetensors>` (mmdet names), else random ones (the
 //! network's time does not depend on the values). `HLCF_FRCNN_BENCH_RUNS` (default 3) timed
-//! runs after one warm-up; `HLCF_FRCNN_BENCH_ENGINES` (default `host,flex,wgpu`).
+//! runs after one warm-up; `HLCF_FRCNN_BENCH_ENGINES` (default `host,host-direct,flex,wgpu`;
+//! `host-direct` is the CPU engine with its stride-1 3x3 convs direct instead of Winograd's, and
+//! prints the ratio to `host` measured in the same run).
 //!
 //!     CARGO_TARGET_DIR=/var/cache/hlcf/target cargo bench --workspace --bench faster_rcnn
 
 use burn::tensor::Device;
 use models::faster_rcnn::preprocess::{self, ImageU8};
 use models::faster_rcnn::{FasterRcnn, FasterRcnnConfig};
+use models::cpu_engine::ConvAlgorithm;
 use models::Engine;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -91,13 +94,14 @@ fn peak_rss_mb() -> Option<f64> {
     Some(line.split_whitespace().nth(1)?.parse::<f64>().ok()? / 1024.0)
 }
 
-fn bench(name: &str, device: &Device, engine: Engine, img: &ImageU8, runs: usize, macs: f64) -> Option<f64> {
+fn bench(name: &str, device: &Device, engine: Engine, algo: ConvAlgorithm, img: &ImageU8, runs: usize, macs: f64) -> Option<f64> {
     let cfg = FasterRcnnConfig::release();
     let m = match std::env::var_os("HLCF_FRCNN_WEIGHTS") {
         Some(p) => FasterRcnn::load(cfg, PathBuf::from(p).as_path(), device).expect("load weights"),
         None => FasterRcnn::new_random(cfg, device).expect("model"),
     };
     let m = m.with_engine(engine).expect("engine");
+    let m = if engine == Engine::Host { m.with_conv_algorithm(algo).expect("conv algorithm") } else { m };
     let t0 = Instant::now();
     let first = m.detect(img).expect("detect");
     let cold = ms(t0);
@@ -126,7 +130,7 @@ fn bench(name: &str, device: &Device, engine: Engine, img: &ImageU8, runs: usize
     }
     let (net, post, conv) = (median(net), median(post), median(conv));
     println!(
-        "{name:5}: {:9.1} ms/image median of {runs} (network {net:.1}, post-processing {post:.1}, resize+normalise {:.1}); \
+        "{name:11}: {:9.1} ms/image median of {runs} (network {net:.1}, post-processing {post:.1}, resize+normalise {:.1}); \
          convs {conv:.1} ms = {:.0} GFLOP/s; first run {cold:.0} ms; {} detections",
         net + post,
         median(pre),
@@ -156,25 +160,33 @@ fn main() {
         2.0 * macs / 1e9
     );
     println!("gemm roofline (conv-shaped product, {} threads): {:.0} GFLOP/s", rayon::current_num_threads(), gemm_roofline());
-    let engines = std::env::var("HLCF_FRCNN_BENCH_ENGINES").unwrap_or_else(|_| "host,flex,wgpu".into());
+    let engines = std::env::var("HLCF_FRCNN_BENCH_ENGINES").unwrap_or_else(|_| "host,host-direct,flex,wgpu".into());
+    let mut host = None;
     for e in engines.split(',') {
         match e.trim() {
             "host" => {
-                bench("host", &Device::flex(), Engine::Host, &img, runs, macs);
+                let t = bench("host", &Device::flex(), Engine::Host, ConvAlgorithm::Auto, &img, runs, macs);
                 if let Some(mb) = peak_rss_mb() {
                     println!("peak resident memory after the CPU engine: {mb:.0} MB");
                 }
+                host = t;
+            }
+            "host-direct" => {
+                let t = bench("host-direct", &Device::flex(), Engine::Host, ConvAlgorithm::Direct, &img, runs, macs);
+                if let (Some(h), Some(d)) = (host, t) {
+                    println!("Winograd's 3x3 convs (host) against the direct ones (host-direct): {:.2}x on the image", d / h);
+                }
             }
             "flex" => {
-                bench("flex", &Device::flex(), Engine::Burn, &img, runs, macs);
+                bench("flex", &Device::flex(), Engine::Burn, ConvAlgorithm::Auto, &img, runs, macs);
             }
             "wgpu" => match gpu::GpuContext::new().map_err(|e| e.to_string()).and_then(|c| models::burn_device_on(&c).map_err(|e| e.to_string())) {
                 Ok(dev) => {
-                    bench("wgpu", &dev, Engine::Burn, &img, runs, macs);
+                    bench("wgpu", &dev, Engine::Burn, ConvAlgorithm::Auto, &img, runs, macs);
                 }
                 Err(err) => println!("wgpu : SKIPPED (no device: {err})"),
             },
-            other => println!("unknown engine {other:?} (host, flex, wgpu)"),
+            other => println!("unknown engine {other:?} (host, host-direct, flex, wgpu)"),
         }
     }
 }

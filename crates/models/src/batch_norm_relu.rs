@@ -21,6 +21,7 @@ use burn::backend::autodiff::Autodiff;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{AutodiffBackend, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::tensor::{Device, Tensor, TensorData};
+use crate::simd::kernel;
 use rayon::prelude::*;
 
 /// Rows per task of the parallel passes.
@@ -76,30 +77,6 @@ fn flex_tensor(values: Vec<f32>, shape: [usize; 2]) -> FloatTensor<Flex> {
 fn flex_vector(values: Vec<f32>) -> FloatTensor<Flex> {
     let n = values.len();
     FloatTensor::<Flex>::from_data(TensorData::new(values, [n]))
-}
-
-/// Compiles a kernel twice: as written, and with AVX2 (chosen at run time). The release build
-/// targets baseline x86-64, where these loops get 128-bit vectors only. No FMA: the rounding
-/// is the same in both versions.
-macro_rules! kernel {
-    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        $(#[$doc])*
-        fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            fn body($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2")]
-            unsafe fn avx2($($arg: $ty),*) {
-                body($($arg),*)
-            }
-            #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2 (checked above)
-                return unsafe { avx2($($arg),*) };
-            }
-            body($($arg),*)
-        }
-    };
 }
 
 kernel! {

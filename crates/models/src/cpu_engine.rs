@@ -14,6 +14,8 @@ use burn::nn::conv::ConvTranspose2d;
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+mod winograd;
+
 /// A channels-last map with a zero border: pixel (y, x) of the h x w map starts at
 /// ((y + 1) * (w + 2) + x + 1) * c. Two spare pixels at the end keep the last overlapping view
 /// of a stride-1 3x3 conv inside the buffer.
@@ -176,6 +178,17 @@ impl Epilogue<'_> {
     }
 }
 
+/// How a stride-1 3x3 conv is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvAlgorithm {
+    /// Winograd's where the map is large enough ([`winograd::worth_it`]), else direct.
+    Auto,
+    /// The direct products (for comparisons).
+    Direct,
+    /// Winograd's on every map (tests).
+    Winograd,
+}
+
 /// A conv with padding k / 2 (k = 1, 3, 5, 7, ...), stride 1 or 2, BatchNorm folded in, its
 /// weights as the right operand: rows (dy, dx, ci), columns co.
 ///
@@ -184,11 +197,19 @@ impl Epilogue<'_> {
 ///   - k / 2 on: each product's left operand is a view of the input itself (rows overlap), and
 ///   the result lands in the output map's interior; the junk outputs x = w, w + 1 fall on its
 ///   border and are zeroed.
+/// - 3x3, stride 1, on maps large enough ([`ConvAlgorithm::Auto`]): Winograd's F(4x4, 3x3)
+///   ([`winograd`]), 4x fewer multiply-adds than the products above (these convs are two
+///   thirds of Faster R-CNN's work, and most of PointPillars').
 /// - Everything else (stride 2, the 7x7 stem): each task copies its output pixels' input runs
 ///   into an im2col block (zeros outside the map) and runs one product.
 #[derive(Debug)]
 pub struct HostConv {
     w: Vec<f32>,
+    /// The Winograd-transformed weights of a stride-1 3x3 conv ([`winograd::transform_weights`];
+    /// 4x the direct weights), made at load so that memory does not step up at the first frame
+    /// whose maps are large enough; `None` for other convs and [`ConvAlgorithm::Direct`].
+    wino: Option<Vec<f32>>,
+    algo: ConvAlgorithm,
     b: Vec<f32>,
     pub cin: usize,
     pub cout: usize,
@@ -216,7 +237,30 @@ impl HostConv {
                 }
             }
         }
-        Ok(HostConv { w, b: bias.to_vec(), cin, cout, k, stride })
+        let wino = (k == 3 && stride == 1).then(|| winograd::transform_weights(&w, cin, cout));
+        Ok(HostConv { w, wino, algo: ConvAlgorithm::Auto, b: bias.to_vec(), cin, cout, k, stride })
+    }
+
+    /// The same conv with the algorithm `algo` (Winograd's: stride-1 3x3 convs only).
+    pub fn with_algorithm(mut self, algo: ConvAlgorithm) -> Result<Self, String> {
+        if algo == ConvAlgorithm::Winograd && (self.k, self.stride) != (3, 1) {
+            return Err(format!("Winograd's algorithm is for stride-1 3x3 convs, not {0}x{0} stride {1}", self.k, self.stride));
+        }
+        self.algo = algo;
+        if algo == ConvAlgorithm::Direct {
+            self.wino = None;
+        }
+        Ok(self)
+    }
+
+    /// Whether a forward on `x` takes Winograd's algorithm.
+    pub fn uses_winograd(&self, x: &Padded) -> bool {
+        self.wino.is_some()
+            && match self.algo {
+                ConvAlgorithm::Auto => winograd::worth_it(x.h, x.w),
+                ConvAlgorithm::Direct => false,
+                ConvAlgorithm::Winograd => true,
+            }
     }
 
     /// The output dims (h, w) for an input map (padding k / 2).
@@ -238,7 +282,9 @@ impl HostConv {
             assert_eq!((id.h, id.w, id.c), (out.h, out.w, out.c), "host engine: residual dims");
         }
         let (cin, cout, wp, k) = (self.cin, self.cout, x.wp(), self.k);
-        if self.stride == 1 && k <= 3 {
+        if let Some(u) = self.wino.as_ref().filter(|_| self.uses_winograd(x)) {
+            winograd::forward(u, &self.b, x, &mut out, epi);
+        } else if self.stride == 1 && k <= 3 {
             // output pixel o = y * wp + x starts at the out map's pixel (0, 0); tasks of
             // TASK_ROWS pixels run their k products and then the epilogue while in cache
             let kc = k * cin;
@@ -514,23 +560,43 @@ mod tests {
     }
 
     /// 1x1, 3x3 and 7x7 convs, stride 1 and 2, with each epilogue, against the naive conv, on
-    /// maps wide enough to split into several tasks and with odd sizes; the output border stays
-    /// zero, and a reused output map gives the same values.
+    /// maps wide enough to split into several tasks and with odd sizes; stride-1 3x3 convs both
+    /// by Winograd's algorithm and directly, also at wider channels and on a map large enough
+    /// for Winograd's tasks, whose tile rows span several blocks. The output border stays zero, and a reused output map gives the same
+    /// values.
     #[test]
     fn general_convs_match_naive() {
+        let mut cases: Vec<(usize, usize, usize, usize, usize, usize)> = Vec::new();
         for (k, stride) in [(1, 1), (1, 2), (3, 1), (3, 2), (7, 2), (7, 1)] {
             for (h, w) in [(4, 601), (9, 600), (5, 7), (7, 5), (1, 1), (2, 3)] {
-                let (cin, cout) = (3, 4);
-                let x = values(cin * h * w, (h * w * k + stride) as u64);
-                let wt = values(cout * cin * k * k, 7);
-                let b = values(cout, 9);
-                let hc = HostConv::from_weights(&wt, [cout, cin, k, k], &b, stride).unwrap();
+                cases.push((k, stride, h, w, 3, 4));
+            }
+        }
+        // Winograd on whole maps, and (the last: over 2M transformed values) by tasks
+        for (h, w) in [(9, 150), (6, 131), (3, 2), (17, 6), (61, 402)] {
+            cases.push((3, 1, h, w, 40, 24));
+        }
+        for (k, stride, h, w, cin, cout) in cases {
+            let x = values(cin * h * w, (h * w * k + stride) as u64);
+            let wt = values(cout * cin * k * k, 7);
+            let b = values(cout, 9);
+            let conv = || HostConv::from_weights(&wt, [cout, cin, k, k], &b, stride).unwrap();
+            let convs = if (k, stride) == (3, 1) {
+                vec![conv().with_algorithm(ConvAlgorithm::Direct).unwrap(), conv().with_algorithm(ConvAlgorithm::Winograd).unwrap()]
+            } else {
+                assert!(conv().with_algorithm(ConvAlgorithm::Winograd).is_err(), "k {k} stride {stride}: Winograd refused");
+                vec![conv()]
+            };
+            let (want, ho, wo) = naive_k(&x, h, w, cin, &wt, &b, cout, k, stride);
+            let scale = want.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+            for hc in convs {
+                let path = if hc.uses_winograd(&Padded::zeros(h, w, cin)) { "winograd" } else { "direct" };
+                let what = format!("k {k} stride {stride} {h}x{w} {cin}->{cout} {path}");
                 let input = Padded::from_chw(&x, cin, h, w);
                 let (oh, ow) = hc.out_size(&input);
+                assert_eq!((oh, ow), (ho, wo));
                 let id_vals = values(cout * oh * ow, 11);
                 let id = Padded::from_chw(&id_vals, cout, oh, ow);
-                let (want, ho, wo) = naive_k(&x, h, w, cin, &wt, &b, cout, k, stride);
-                assert_eq!((oh, ow), (ho, wo));
                 for (name, epi) in [("linear", Epilogue::Linear), ("relu", Epilogue::Relu), ("add_relu", Epilogue::AddRelu(&id))] {
                     let out = hc.forward(&input, Padded::zeros(oh, ow, cout), epi);
                     // a reused map (stale interior, zero border) gives the same result
@@ -540,7 +606,7 @@ mod tests {
                         stale.data[at..at + ow * cout].fill(f32::NAN);
                     }
                     let again = hc.forward(&input, stale, epi);
-                    assert!(again.data.iter().zip(&out.data).all(|(a, b)| a.to_bits() == b.to_bits()), "k {k} stride {stride} {name}: reused map differs");
+                    assert!(again.data.iter().zip(&out.data).all(|(a, b)| a.to_bits() == b.to_bits()), "{what} {name}: reused map differs");
                     let got = out.to_chw();
                     let worst = got
                         .iter()
@@ -555,16 +621,33 @@ mod tests {
                             (g as f64 - r).abs()
                         })
                         .fold(0.0, f64::max);
-                    assert!(worst < 1e-5, "k {k} stride {stride} {h}x{w} {name}: max |diff| {worst}");
+                    // relative to the largest value: direct 1e-6; Winograd's F(4x4, 3x3) rounds
+                    // more (its transforms' coefficients reach 8), measured 1.6e-6 here
+                    let tol = if path == "winograd" { 4e-6 } else { 1e-6 };
+                    assert!(worst < tol * scale.max(10.0), "{what} {name}: max |diff| {worst} (largest value {scale:.1})");
                     let mut border = out.data.clone();
                     for y in 0..oh {
                         let at = out.at(y, 0);
                         border[at..at + ow * cout].fill(0.0);
                     }
-                    assert!(border.iter().all(|&v| v == 0.0), "k {k} stride {stride} {h}x{w} {name}: non-zero border");
+                    assert!(border.iter().all(|&v| v == 0.0), "{what} {name}: non-zero border");
                 }
             }
         }
+    }
+
+    /// By default a stride-1 3x3 conv takes Winograd's algorithm on large maps only.
+    #[test]
+    fn winograd_where_it_pays() {
+        let conv = HostConv::from_weights(&[0.0; 9 * 4], [2, 2, 3, 3], &[0.0; 2], 1).unwrap();
+        assert!(conv.uses_winograd(&Padded::zeros(104, 336, 2)), "layer1-sized map");
+        assert!(conv.uses_winograd(&Padded::zeros(26, 84, 2)), "layer3-sized map");
+        assert!(conv.uses_winograd(&Padded::zeros(13, 42, 2)), "layer4-sized map");
+        assert!(!conv.uses_winograd(&Padded::zeros(7, 21, 2)), "P6-sized map");
+        let conv = conv.with_algorithm(ConvAlgorithm::Direct).unwrap();
+        assert!(!conv.uses_winograd(&Padded::zeros(104, 336, 2)), "direct on request");
+        let conv = HostConv::from_weights(&[0.0; 9 * 4], [2, 2, 3, 3], &[0.0; 2], 2).unwrap();
+        assert!(!conv.uses_winograd(&Padded::zeros(104, 336, 2)), "stride 2");
     }
 
     #[test]

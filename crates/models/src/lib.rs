@@ -12,6 +12,7 @@ pub mod device;
 pub mod faster_rcnn;
 pub mod frustum_pointnet;
 pub mod pointpillars;
+mod simd;
 
 pub use device::{burn_device_on, guarded, in_guarded_stage};
 pub use pointpillars::{Engine, PointPillars, PointPillarsConfig};

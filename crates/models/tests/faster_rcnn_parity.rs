@@ -386,6 +386,10 @@ fn pair_as_one_batch(dev: &Device, engine: Engine, name: &str) {
     for (img, got) in [&l, &r].into_iter().zip(many) {
         let want = m.detect(img).unwrap();
         let got = got.unwrap();
+        if engine == Engine::Host {
+            // the two images run side by side on the threads: the same arithmetic as alone
+            assert_eq!(format!("{got:?}"), format!("{want:?}"), "{name}: side by side differs from alone");
+        }
         assert_eq!(got.len(), want.len(), "{name}");
         for (g, w) in got.iter().zip(&want) {
             assert_eq!(g.label, w.label, "{name}");

@@ -4,7 +4,7 @@
 
 use super::network::{Bottleneck, FasterRcnnNet};
 use super::HostMap;
-use crate::cpu_engine::{add_upsampled, linear, max_pool_3x3_s2, subsample2, Epilogue, HostConv, Padded};
+use crate::cpu_engine::{add_upsampled, linear, max_pool_3x3_s2, subsample2, ConvAlgorithm, Epilogue, HostConv, Padded};
 use crate::pointpillars::inference::fold_conv;
 use crate::pointpillars::network::Layer;
 use crate::pointpillars::to_vec;
@@ -12,19 +12,19 @@ use crate::Error;
 use burn::nn::conv::Conv2d;
 use burn::nn::{BatchNorm, Linear};
 
-fn folded(conv: &Conv2d, bn: &BatchNorm) -> Result<HostConv, Error> {
+fn folded(conv: &Conv2d, bn: &BatchNorm, algo: ConvAlgorithm) -> Result<HostConv, Error> {
     let f = fold_conv(conv, bn)?;
-    HostConv::from_weights(&f.weight, f.shape, &f.bias, conv.stride[0]).map_err(Error::Config)
+    HostConv::from_weights(&f.weight, f.shape, &f.bias, conv.stride[0]).and_then(|c| c.with_algorithm(algo)).map_err(Error::Config)
 }
 
-fn plain(conv: &Conv2d) -> Result<HostConv, Error> {
+fn plain(conv: &Conv2d, algo: ConvAlgorithm) -> Result<HostConv, Error> {
     let shape = conv.weight.dims();
     let w = to_vec(conv.weight.val())?;
     let b = match &conv.bias {
         Some(b) => to_vec(b.val())?,
         None => vec![0.0; shape[0]],
     };
-    HostConv::from_weights(&w, shape, &b, conv.stride[0]).map_err(Error::Config)
+    HostConv::from_weights(&w, shape, &b, conv.stride[0]).and_then(|c| c.with_algorithm(algo)).map_err(Error::Config)
 }
 
 fn host_linear(l: &Linear) -> Result<(Vec<f32>, Vec<f32>, usize), Error> {
@@ -45,13 +45,18 @@ struct HostBottleneck {
 }
 
 impl HostBottleneck {
-    fn new(b: &Bottleneck) -> Result<Self, Error> {
+    fn new(b: &Bottleneck, algo: ConvAlgorithm) -> Result<Self, Error> {
         let down = match b.downsample.as_slice() {
             [] => None,
-            [Layer::Conv(c), Layer::Norm(n)] => Some(folded(c, n)?),
+            [Layer::Conv(c), Layer::Norm(n)] => Some(folded(c, n, algo)?),
             _ => return Err(Error::Config("a bottleneck's downsample is not (conv, BatchNorm)".into())),
         };
-        Ok(HostBottleneck { conv1: folded(&b.conv1, &b.bn1)?, conv2: folded(&b.conv2, &b.bn2)?, conv3: folded(&b.conv3, &b.bn3)?, down })
+        Ok(HostBottleneck {
+            conv1: folded(&b.conv1, &b.bn1, algo)?,
+            conv2: folded(&b.conv2, &b.bn2, algo)?,
+            conv3: folded(&b.conv3, &b.bn3, algo)?,
+            down,
+        })
     }
 
     fn forward(&self, x: &Padded, pool: &MapPool) -> Padded {
@@ -102,7 +107,10 @@ impl MapPool {
 /// The network on the host engine (weights folded once, at load).
 #[derive(Debug)]
 pub struct HostFasterRcnn {
-    pool: MapPool,
+    /// One map pool per image in flight (a stereo pair runs side by side): each run takes a
+    /// pool for itself and gives it back, so each pool sees one run's pattern of maps and stays
+    /// the same size frame after frame (shared, the two runs' interleaving made it grow).
+    pools: std::sync::Mutex<Vec<MapPool>>,
     stem: HostConv,
     stages: Vec<Vec<HostBottleneck>>,
     lateral: Vec<HostConv>,
@@ -132,22 +140,23 @@ fn to_host_map(p: &Padded) -> HostMap {
 }
 
 impl HostFasterRcnn {
-    pub fn new(net: &FasterRcnnNet) -> Result<Self, Error> {
+    /// `algo`: how the stride-1 3x3 convs run ([`ConvAlgorithm::Auto`] unless comparing).
+    pub fn new(net: &FasterRcnnNet, algo: ConvAlgorithm) -> Result<Self, Error> {
         let bb = &net.backbone;
         let stages = [&bb.layer1, &bb.layer2, &bb.layer3, &bb.layer4]
             .iter()
-            .map(|s| s.iter().map(HostBottleneck::new).collect::<Result<Vec<_>, _>>())
+            .map(|s| s.iter().map(|b| HostBottleneck::new(b, algo)).collect::<Result<Vec<_>, _>>())
             .collect::<Result<Vec<_>, _>>()?;
         let head = &net.roi_head.bbox_head;
         Ok(HostFasterRcnn {
-            pool: MapPool::default(),
-            stem: folded(&bb.conv1, &bb.bn1)?,
+            pools: Default::default(),
+            stem: folded(&bb.conv1, &bb.bn1, algo)?,
             stages,
-            lateral: net.neck.lateral_convs.iter().map(|c| plain(&c.conv)).collect::<Result<_, _>>()?,
-            fpn: net.neck.fpn_convs.iter().map(|c| plain(&c.conv)).collect::<Result<_, _>>()?,
-            rpn_conv: plain(&net.rpn_head.rpn_conv)?,
-            rpn_cls: plain(&net.rpn_head.rpn_cls)?,
-            rpn_reg: plain(&net.rpn_head.rpn_reg)?,
+            lateral: net.neck.lateral_convs.iter().map(|c| plain(&c.conv, algo)).collect::<Result<_, _>>()?,
+            fpn: net.neck.fpn_convs.iter().map(|c| plain(&c.conv, algo)).collect::<Result<_, _>>()?,
+            rpn_conv: plain(&net.rpn_head.rpn_conv, algo)?,
+            rpn_cls: plain(&net.rpn_head.rpn_cls, algo)?,
+            rpn_reg: plain(&net.rpn_head.rpn_reg, algo)?,
             fcs: head.shared_fcs.iter().map(host_linear).collect::<Result<_, _>>()?,
             fc_cls: host_linear(&head.fc_cls)?,
             fc_reg: host_linear(&head.fc_reg)?,
@@ -157,7 +166,8 @@ impl HostFasterRcnn {
     /// C2..C5 (kept only with `keep_backbone`), P2..P6 and the RPN's outputs, channels-first.
     #[allow(clippy::type_complexity)]
     pub fn stage_one(&self, input: &[f32], (ph, pw): (usize, usize), keep_backbone: bool) -> (Vec<HostMap>, Vec<HostMap>, Vec<(HostMap, HostMap)>) {
-        let pool = &self.pool;
+        let own_pool = self.pools.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
+        let pool = &own_pool;
         let x = Padded::from_chw(input, 3, ph, pw);
         let stem = conv_on(&self.stem, &x, Epilogue::Relu, pool);
         drop(x);
@@ -199,6 +209,7 @@ impl HostFasterRcnn {
             .collect();
         let neck = ps.iter().map(to_host_map).collect();
         ps.into_iter().for_each(|p| pool.put(p));
+        self.pools.lock().unwrap_or_else(|e| e.into_inner()).push(own_pool);
         (backbone, neck, rpn)
     }
 

@@ -21,6 +21,7 @@ pub use config::FasterRcnnConfig;
 pub use preprocess::ImageU8;
 
 use crate::pointpillars::{to_vec, Engine};
+use crate::cpu_engine::ConvAlgorithm;
 use crate::Error;
 use boxes::Box4;
 use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
@@ -124,7 +125,7 @@ impl FasterRcnn {
 
     /// Every constructor ends here: the CPU engine on the CPU device, else Burn on the device.
     fn from_net(config: FasterRcnnConfig, net: FasterRcnnNet, device: &Device) -> Result<Self, Error> {
-        let host = if *device == Device::flex() { Some(host::HostFasterRcnn::new(&net)?) } else { None };
+        let host = if *device == Device::flex() { Some(host::HostFasterRcnn::new(&net, ConvAlgorithm::Auto)?) } else { None };
         Ok(FasterRcnn { config, net, device: device.clone(), host })
     }
 
@@ -137,9 +138,19 @@ impl FasterRcnn {
             }
             Engine::Host => match self.host.take() {
                 Some(h) => Some(h),
-                None => Some(host::HostFasterRcnn::new(&self.net)?),
+                None => Some(host::HostFasterRcnn::new(&self.net, ConvAlgorithm::Auto)?),
             },
         };
+        Ok(self)
+    }
+
+    /// The CPU engine with its stride-1 3x3 convs computed by `algo` (the default is
+    /// [`ConvAlgorithm::Auto`]; [`ConvAlgorithm::Direct`] is the baseline of the benchmark).
+    pub fn with_conv_algorithm(mut self, algo: ConvAlgorithm) -> Result<Self, Error> {
+        if self.host.is_none() {
+            return Err(Error::Config("the conv algorithm is the CPU engine's: run it on the CPU engine".into()));
+        }
+        self.host = Some(host::HostFasterRcnn::new(&self.net, algo)?);
         Ok(self)
     }
 
@@ -189,13 +200,19 @@ impl FasterRcnn {
 
     /// Detections on several images (a stereo pair). On Burn's engine, images whose inputs have
     /// the same padded size (KITTI's left and right) go through the network as one batch; the
-    /// CPU engine runs them one after the other. Each image's detections are what `detect` gives.
-    /// An image that cannot be taken (see `detect`) fails alone.
+    /// CPU engine runs them side by side on the thread pool (each image's convs are split over
+    /// the threads too; the other image fills the gaps: the post-processing, the small maps).
+    /// Each image's detections are what `detect` gives. An image that cannot be taken (see
+    /// `detect`) fails alone.
     pub fn detect_many(&self, imgs: &[&ImageU8]) -> Vec<Result<Vec<Detection>, Error>> {
+        if self.host.is_some() {
+            use rayon::prelude::*;
+            return imgs.par_iter().map(|i| self.detect(i)).collect();
+        }
         let inputs: Vec<Result<NetInput, Error>> = imgs.iter().map(|i| self.prepare(i)).collect();
         let ok: Vec<&NetInput> = inputs.iter().filter_map(|i| i.as_ref().ok()).collect();
         let same = ok.windows(2).all(|w| w[0].padded_hw == w[1].padded_hw);
-        if self.host.is_some() || ok.len() < 2 || !same {
+        if ok.len() < 2 || !same {
             return inputs.into_iter().map(|i| Ok(self.run(&i?, false)?.0)).collect();
         }
         let batch = crate::guarded("Faster R-CNN", &self.device, || self.run_batch(&ok));
