@@ -101,7 +101,8 @@ fn bench(name: &str, device: &Device, engine: Engine, algo: ConvAlgorithm, img: 
         None => FasterRcnn::new_random(cfg, device).expect("model"),
     };
     let m = m.with_engine(engine).expect("engine");
-    let m = if engine == Engine::Host { m.with_conv_algorithm(algo).expect("conv algorithm") } else { m };
+    // (the CPU engine is built with ConvAlgorithm::Auto)
+    let m = if algo != ConvAlgorithm::Auto { m.with_conv_algorithm(algo).expect("conv algorithm") } else { m };
     let t0 = Instant::now();
     let first = m.detect(img).expect("detect");
     let cold = ms(t0);

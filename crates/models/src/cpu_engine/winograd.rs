@@ -119,7 +119,7 @@ fn tiles(h: usize, w: usize) -> usize {
 fn forward_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue) {
     let (cin, cout, h, w) = (x.c, out.c, x.h, x.w);
     let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
-    let (row, wp) = (out.wp() * cout, x.wp());
+    let row = out.wp() * cout;
     // tasks of whole tile rows (M output rows each), about a block of tiles each (every task
     // reads all of U, 4x the direct conv's weights), and at least 2 per thread
     let rows_per_task = (TILES / tw).clamp(1, th.div_ceil(2 * rayon::current_num_threads()).max(1));
@@ -136,12 +136,7 @@ fn forward_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epi
             // input transform: V[k][tile][ci]
             for i in 0..n {
                 let (ty, tx) = (ty0 + (first + i) / tw, (first + i) % tw);
-                // patch pixel (r, c) is padded pixel (M ty + r, M tx + c); past the border: zero
-                let d: [&[f32]; P] = std::array::from_fn(|rc| {
-                    let (pr, pc) = (M * ty + rc / A, M * tx + rc % A);
-                    if pr < h + 2 && pc < w + 2 { &x.data[(pr * wp + pc) * cin..][..cin] } else { &zero[..] }
-                });
-                input_tile(&d, &mut v[i * cin..], n * cin);
+                transform_patch(x, (ty, tx), &zero, &mut v[i * cin..], n * cin);
             }
             // the P products M[k] = V[k] U[k]
             for k in 0..P {
@@ -167,7 +162,7 @@ const WHOLE_MAP_VALUES: usize = 2 << 20;
 fn forward_whole_map(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue) {
     let (cin, cout, h, w) = (x.c, out.c, x.h, x.w);
     let (tw, n) = (w.div_ceil(M), tiles(h, w));
-    let (row, wp) = (out.wp() * cout, x.wp());
+    let row = out.wp() * cout;
     let zero = vec![0.0f32; cin];
     let (mut v, mut m) = WHOLE_MAP.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
     v.resize(n * P * cin, 0.0);
@@ -175,11 +170,7 @@ fn forward_whole_map(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Ep
     // input transforms, V[tile][k][ci]
     v.par_chunks_mut(P * cin).enumerate().for_each(|(i, vt)| {
         let (ty, tx) = (i / tw, i % tw);
-        let d: [&[f32]; P] = std::array::from_fn(|rc| {
-            let (pr, pc) = (M * ty + rc / A, M * tx + rc % A);
-            if pr < h + 2 && pc < w + 2 { &x.data[(pr * wp + pc) * cin..][..cin] } else { &zero[..] }
-        });
-        input_tile(&d, vt, cin);
+        transform_patch(x, (ty, tx), &zero, vt, cin);
     });
     // the P products M[k] = V[k] U[k]
     m.par_chunks_mut(n * cout).enumerate().for_each(|(k, mk)| {
@@ -196,6 +187,17 @@ fn forward_whole_map(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Ep
         }
     });
     WHOLE_MAP.lock().unwrap_or_else(|e| e.into_inner()).push((v, m));
+}
+
+/// The input transform of tile (ty, tx) of `x` into `v[k * stride + c]`: its patch pixel (r, c)
+/// is padded pixel (M ty + r, M tx + c), and `zero` (one pixel's zeros) past the border.
+fn transform_patch(x: &Padded, (ty, tx): (usize, usize), zero: &[f32], v: &mut [f32], stride: usize) {
+    let (cin, wp) = (x.c, x.wp());
+    let d: [&[f32]; P] = std::array::from_fn(|rc| {
+        let (pr, pc) = (M * ty + rc / A, M * tx + rc % A);
+        if pr < x.h + 2 && pc < x.w + 2 { &x.data[(pr * wp + pc) * cin..][..cin] } else { zero }
+    });
+    input_tile(&d, v, stride);
 }
 
 /// Writes a tile's pixels `y` ([M * M][cout]) inside the map (h, w) through the epilogue into

@@ -150,6 +150,7 @@ impl FasterRcnn {
         if self.host.is_none() {
             return Err(Error::Config("the conv algorithm is the CPU engine's: run it on the CPU engine".into()));
         }
+        self.host = None; // one folded copy at a time
         self.host = Some(host::HostFasterRcnn::new(&self.net, algo)?);
         Ok(self)
     }
