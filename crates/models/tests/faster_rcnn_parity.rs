@@ -8,7 +8,7 @@
 mod common;
 
 use burn::tensor::Device;
-use common::{read_safetensors, rel_err, St};
+use common::{parse_safetensors, read_safetensors, rel_err, St};
 use models::faster_rcnn::preprocess::{self, ImageU8, NetInput};
 use models::faster_rcnn::{Detection, FasterRcnn, FasterRcnnConfig, Neck};
 use models::Engine;
@@ -283,7 +283,7 @@ fn resize_matches_mmcv() {
 #[test]
 fn bad_weights_are_named() {
     let f = fixture();
-    let mut tensors = read_safetensors_bytes(&f.weights);
+    let mut tensors = parse_safetensors(&f.weights);
     tensors.remove("rpn_head.rpn_cls.weight");
     let err = FasterRcnn::load_bytes(f.config.clone(), common::safetensors_bytes(&tensors), "cut.safetensors", &Device::flex())
         .expect_err("a missing tensor must fail");
@@ -293,13 +293,6 @@ fn bad_weights_are_named() {
     stock.anchor_ratios = vec![0.5, 1.0, 2.0];
     let err = FasterRcnn::load_bytes(stock, f.weights.clone(), "tiny.safetensors", &Device::flex()).expect_err("3 anchors on 4");
     assert!(err.to_string().contains("rpn_head.rpn_cls.weight"), "{err}");
-}
-
-fn read_safetensors_bytes(bytes: &[u8]) -> BTreeMap<String, St> {
-    let dir = tempfile::tempdir().unwrap();
-    let p = dir.path().join("w.safetensors");
-    std::fs::write(&p, bytes).unwrap();
-    read_safetensors(&p)
 }
 
 /// The release's full-size model (ResNet-101, 256-wide FPN, 1024-wide FCs; random weights,

@@ -187,10 +187,7 @@ fn forward_matches_the_release_on_wgpu() {
 /// release's key (not a silent partial load).
 #[test]
 fn missing_or_misshaped_weights_are_named() {
-    let tmp = tempfile::tempdir().unwrap();
-    let path = tmp.path().join("w.safetensors");
-    std::fs::write(&path, converted()).unwrap();
-    let all = read_safetensors(&path);
+    let all = common::parse_safetensors(&converted());
     let device = Device::flex();
     let load = |m: &BTreeMap<String, St>| {
         FrustumPointNet::load_bytes(FrustumPointNetConfig::release(), common::safetensors_bytes(m), "edited", &device, Arc::new(CpuSamplingOps))

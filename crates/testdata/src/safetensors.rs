@@ -46,7 +46,11 @@ impl St {
 }
 
 pub fn read_safetensors(path: &Path) -> BTreeMap<String, St> {
-    let data = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    parse_safetensors(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
+}
+
+/// The tensors of a safetensors file's bytes (a checkpoint made in memory).
+pub fn parse_safetensors(data: &[u8]) -> BTreeMap<String, St> {
     let n = u64::from_le_bytes(data[0..8].try_into().unwrap()) as usize;
     let header: serde_json::Value = serde_json::from_slice(&data[8..8 + n]).unwrap();
     let body = &data[8 + n..];

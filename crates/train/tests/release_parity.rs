@@ -12,8 +12,9 @@ use models::frustum_pointnet::weights::release_name;
 use models::frustum_pointnet::{Batch, FrustumPointNet, FrustumPointNetConfig, FrustumPointNetNet, ReplayDraws};
 use std::path::PathBuf;
 use std::sync::Arc;
+use burn::module::Module;
 use testdata::rel_err;
-use testdata::safetensors::{read_safetensors, St};
+use testdata::safetensors::{parse_safetensors, read_safetensors, St};
 use train::{LossKind, OptimConfig, Targets, Trainer};
 
 /// The bar: losses and weights within 1e-4 relative.
@@ -213,11 +214,7 @@ fn five_steps_of_the_fixed_loss_match_pytorch() {
 
 /// The checkpoint's tensors (release names, PyTorch layouts) of `net`.
 fn release_tensors(net: &FrustumPointNetNet) -> std::collections::BTreeMap<String, St> {
-    let bytes = train::checkpoint::to_bytes(net, None, &serde_json::json!({})).expect("checkpoint bytes");
-    let dir = tempfile::tempdir().unwrap();
-    let p = dir.path().join("w.safetensors");
-    std::fs::write(&p, bytes).unwrap();
-    read_safetensors(&p)
+    parse_safetensors(&train::checkpoint::to_bytes(net, None, &serde_json::json!({})).expect("checkpoint bytes"))
 }
 
 fn five_steps(kind: LossKind, prefix: &str) {
@@ -255,7 +252,8 @@ fn five_steps(kind: LossKind, prefix: &str) {
     }
 
     // after the fifth step: the update, and the BatchNorm statistics
-    let w5 = release_tensors(trainer.net());
+    // read as the trainer's checkpoints are: through `valid()`, which syncs the statistics
+    let w5 = release_tensors(&trainer.net().valid());
     let (mut num, mut den) = (0f64, 0f64);
     let mut worst = (0f64, String::new());
     let (mut updated, mut stats, mut noise) = (0, 0, 0);
@@ -263,9 +261,8 @@ fn five_steps(kind: LossKind, prefix: &str) {
         let Some(theirs) = t.get(&format!("{prefix}final.{key}")) else { panic!("{key}: not in PyTorch's final state") };
         let (a, b, z) = (ours.to_f32(), theirs.to_f32(), w0[key].to_f32());
         if key.ends_with("running_mean") || key.ends_with("running_var") {
-            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
-            let diff = a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) as f64;
-            assert!(diff <= BN_STATS_TOL * scale, "{key}: BatchNorm statistic {:.2e} off (relative)", diff / scale);
+            let (rel, _) = rel_err(&a, &b);
+            assert!(rel <= BN_STATS_TOL, "{key}: BatchNorm statistic {rel:.2e} off (relative)");
             stats += 1;
         } else if cancelled_by_batch_norm(key) {
             // moved by rounding noise only, by at most lr per step

@@ -99,9 +99,8 @@ fn update_running_stats(bn: &BatchNorm, mean: Tensor<1>, var: Tensor<1>, m: usiz
     let rv = bn.running_var.value_sync().to_device(&device);
     bn.running_mean.update((rm.mul_scalar(1.0 - mom) + mean.reshape([c]).mul_scalar(mom)).detach());
     bn.running_var.update((rv.mul_scalar(1.0 - mom) + unbiased.reshape([c]).mul_scalar(mom)).detach());
-    // Burn keeps an update pending (per thread) until the next `value_sync`; what a checkpoint
-    // or an inference copy reads is the synced value, which would lag by one batch.
-    let _ = (bn.running_mean.value_sync(), bn.running_var.value_sync());
+    // Burn keeps the update pending until a sync: the next one here, or `valid()`, which every
+    // checkpoint and inference copy goes through
 }
 
 /// The largest divisor of `m` not above sqrt(m): rows per block of a two-level reduction.

@@ -2,7 +2,7 @@
 #![allow(dead_code, unused_imports)]
 
 pub use testdata::rel_err;
-pub use testdata::safetensors::{read_safetensors, safetensors_bytes, St};
+pub use testdata::safetensors::{parse_safetensors, read_safetensors, safetensors_bytes, St};
 
 /// A wgpu device, or: in CI a loud failure, elsewhere a printed skip. Built as the CLI builds
 /// it: the process's `gpu::GpuContext` handed to Burn (`models::burn_device_on`), so these tests
