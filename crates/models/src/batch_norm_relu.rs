@@ -325,7 +325,7 @@ mod tests {
     use burn::module::Module;
     use burn::nn::{BatchNorm, BatchNormConfig};
     use burn::tensor::activation::relu;
-    use burn::tensor::{Device, Distribution, Tensor};
+    use burn::tensor::{Device, Tensor, TensorData};
 
     fn max_rel(a: Tensor<2>, b: Tensor<2>) -> f32 {
         let scale: f32 = b.clone().abs().max().into_scalar();
@@ -345,15 +345,26 @@ mod tests {
     }
 
     impl Case {
+        /// Fixed values (not Burn's shared random generator, which tests running beside each
+        /// other draw from in any order: the case changed from run to run, and one draw in
+        /// many put an output close enough to zero for the two paths' ReLU masks to differ).
         fn new(rows: usize, c: usize, mean: f64, spread: f64) -> Self {
             let cpu = Device::flex();
-            Case {
-                c,
-                x: Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &cpu).mul_scalar(spread).add_scalar(mean),
-                g: Tensor::<2>::random([rows, c], Distribution::Normal(0.0, 1.0), &cpu),
-                gamma: Tensor::<1>::random([c], Distribution::Uniform(0.5, 1.5), &cpu),
-                beta: Tensor::<1>::random([c], Distribution::Uniform(-0.4, 0.4), &cpu),
-            }
+            let mut state = 0x2545_f491_4f6c_dd1du64;
+            let mut uniform = |lo: f64, hi: f64| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                lo + (hi - lo) * ((state >> 11) as f64 / (1u64 << 53) as f64)
+            };
+            // about N(0, 1): the sum of 12 uniforms less 6
+            let mut normal = move || (0..12).map(|_| uniform(0.0, 1.0)).sum::<f64>() - 6.0;
+            let mut draw = |n: usize, f: &mut dyn FnMut() -> f64| (0..n).map(|_| f() as f32).collect::<Vec<f32>>();
+            let x = draw(rows * c, &mut || normal() * spread + mean);
+            let g = draw(rows * c, &mut || normal());
+            let gamma = draw(c, &mut || 1.0 + 0.5 * (normal() / 3.0).clamp(-1.0, 1.0));
+            let beta = draw(c, &mut || 0.4 * (normal() / 3.0).clamp(-1.0, 1.0));
+            let t2 = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [rows, c]), &cpu);
+            let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [c]), &cpu);
+            Case { c, x: t2(x), g: t2(g), gamma: t1(gamma), beta: t1(beta) }
         }
 
         fn run(&self, f: impl Fn(&BatchNorm, Tensor<2>) -> Tensor<2>) -> [Tensor<2>; 6] {
