@@ -18,7 +18,7 @@ pub const KEY_RULES: &[(&str, &str)] = &[(
 /// A wrapper prefix stripped when *every* key has it (`torch.nn.DataParallel` checkpoints).
 const STRIP_PREFIXES: &[&str] = &["module."];
 
-fn dropped(key: &str) -> bool {
+pub(crate) fn dropped(key: &str) -> bool {
     KEY_RULES.iter().any(|(suffix, _)| key.ends_with(suffix))
 }
 

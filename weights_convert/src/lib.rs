@@ -14,6 +14,8 @@
 //!   created exclusively under a random name beside the output) with provenance metadata;
 //!   [`convert_to_bytes`] makes the same safetensors bytes in memory, with the same checks, for
 //!   callers that load the weights directly (`hlcf lidar` on a `.pth`): no file is written.
+//! - [`random_weights`] makes seeded random weights in a contract's keys and shapes (the same
+//!   safetensors layout), to time a full-size network without a checkpoint.
 //! - Non-finite (NaN / inf) weights are refused by [`check`], naming each tensor: they would
 //!   silently poison every output.
 //!
@@ -36,6 +38,7 @@
 pub mod contract;
 mod convert;
 pub mod pickle;
+mod random;
 mod reader;
 
 pub use contract::{builtin_contracts, Contract, ContractEntry, Model};
@@ -44,6 +47,7 @@ pub use convert::{
     MappedTensor, MismatchReport, NonFinite, Summary, KEY_RULES,
 };
 pub use pickle::TorchDtype;
+pub use random::random_weights;
 pub use reader::{
     read_checkpoint, read_checkpoint_bytes, read_checkpoint_with, Checkpoint, MetaValue,
     ReadLimits, ReadOptions, SourceFormat, Tensor, TensorData,
