@@ -12,15 +12,34 @@ pub enum DeviceChoice {
     Cpu,
 }
 
-/// The GPU context for `choice`: `None` for the CPU. `Auto` falls back to the CPU with a
-/// one-line notice naming `what` when no working GPU is found (no Vulkan driver, or one that
-/// fails the self-check); `Gpu` makes that an error.
+/// The vector width of Mesa's software Vulkan (lavapipe, which only `--device gpu` takes): it
+/// JIT-compiles every compute shader with LLVM, and cubecl's matmul kernels took 10-45 s each at
+/// its default 256-bit vectors (LLVM's coroutine lowering of their barriers dominates). At 64
+/// bits a cold run of the tiny PointPillars on wgpu takes 52 s instead of 309 s, with the same
+/// outputs (32 crashes the driver). Hardware drivers ignore the variable; a value the user set
+/// wins. Called first thing in `main`, before any thread exists or any Vulkan instance reads it.
+pub fn software_vulkan_defaults() {
+    if std::env::var_os("LP_NATIVE_VECTOR_WIDTH").is_none() {
+        std::env::set_var("LP_NATIVE_VECTOR_WIDTH", "64");
+    }
+}
+
+/// The GPU context for `choice`: `None` for the CPU. `Auto` opens hardware only: with no GPU,
+/// a software one (lavapipe: correct, but it compiles shaders for minutes before the first
+/// frame), or one that fails the self-check, it is a one-line notice naming `what` and the CPU.
+/// `Gpu` opens any adapter, software ones included, and makes their absence an error.
 pub fn gpu_context(choice: DeviceChoice, what: &str) -> Result<Option<Arc<gpu::GpuContext>>> {
     match choice {
         DeviceChoice::Cpu => Ok(None),
-        DeviceChoice::Gpu => gpu::GpuContext::new().map(Some).map_err(|e| anyhow::anyhow!("--device gpu: {e}")),
-        DeviceChoice::Auto => match gpu::GpuContext::new() {
+        DeviceChoice::Gpu => gpu::GpuContext::open(gpu::AdapterPolicy::Any, None)
+            .map(Some)
+            .map_err(|e| anyhow::anyhow!("--device gpu: {e}")),
+        DeviceChoice::Auto => match gpu::GpuContext::open(gpu::AdapterPolicy::HardwareOnly, None) {
             Ok(ctx) => Ok(Some(ctx)),
+            Err(e) if e.is_software_only() => {
+                eprintln!("notice: {e}; {what} run on the CPU (--device gpu takes it)");
+                Ok(None)
+            }
             Err(e) => {
                 eprintln!("notice: no usable GPU ({e}); {what} run on the CPU");
                 Ok(None)
@@ -113,18 +132,50 @@ pub fn frustum_localizer(
     ctx: Option<&Arc<gpu::GpuContext>>,
     choice: DeviceChoice,
 ) -> Result<models::frustum_pointnet::FrustumPointNet> {
-    use models::frustum_pointnet::{FrustumPointNet, FrustumPointNetConfig};
     let bytes = weights_bytes(path, weights_convert::Model::FrustumPointNetRelease, None)?;
     // a training checkpoint (`hlcf train-localizer`'s last.safetensors) also holds AdamW's state
     let bytes = train::checkpoint::strip_optimizer(bytes, &path.display().to_string())?;
+    let cfg = models::frustum_pointnet::FrustumPointNetConfig::release();
+    frustum_localizer_from_bytes(cfg, bytes, &path.display().to_string(), ctx, choice)
+}
+
+/// A Frustum PointNet localizer of layout `cfg` from safetensors bytes (`what` names them), on
+/// `ctx`'s GPU with the GPU point ops, or on the CPU with their CPU twin.
+pub fn frustum_localizer_from_bytes(
+    cfg: models::frustum_pointnet::FrustumPointNetConfig,
+    bytes: Vec<u8>,
+    what: &str,
+    ctx: Option<&Arc<gpu::GpuContext>>,
+    choice: DeviceChoice,
+) -> Result<models::frustum_pointnet::FrustumPointNet> {
+    use models::frustum_pointnet::FrustumPointNet;
     let device = burn_device_on(ctx, choice)?;
     let ops: Arc<dyn fusion::sampling::SamplingOps + Send + Sync> = match ctx.filter(|_| is_gpu(&device)) {
         Some(ctx) => Arc::new(gpu::GpuSamplingOps::new(ctx.clone())),
         None => Arc::new(fusion::sampling::CpuSamplingOps),
     };
-    let what = path.display().to_string();
-    let loc = FrustumPointNet::load_bytes(FrustumPointNetConfig::release(), bytes, &what, &device, ops)
+    let loc = FrustumPointNet::load_bytes(cfg, bytes, what, &device, ops)
         .map_err(|e| crate::panics::with_quiet(e.into()))?;
     eprintln!("localizer: Frustum PointNet ({what}) on {}", if is_gpu(&device) { "the GPU (wgpu)" } else { "the CPU (flex)" });
     Ok(loc)
+}
+
+/// The Frustum PointNet layout of a name: `release` (the release's widths) or `tiny`.
+pub fn localizer_config(name: &str) -> Result<models::frustum_pointnet::FrustumPointNetConfig> {
+    use models::frustum_pointnet::FrustumPointNetConfig;
+    match name {
+        "release" => Ok(FrustumPointNetConfig::release()),
+        "tiny" => Ok(FrustumPointNetConfig::tiny()),
+        other => anyhow::bail!("unknown localizer layout {other:?} (release or tiny)"),
+    }
+}
+
+/// Seeded random localizer weights of layout `cfg` (Burn's initialisers on the CPU backend,
+/// BatchNorm the identity) as the safetensors bytes `FrustumPointNet::load_bytes` takes: for
+/// timing and device checks without a trained checkpoint.
+pub fn random_localizer_bytes(cfg: &models::frustum_pointnet::FrustumPointNetConfig, seed: u64) -> Result<Vec<u8>> {
+    let flex = burn::tensor::Device::flex();
+    flex.seed(seed);
+    let net = models::frustum_pointnet::FrustumPointNetNet::init(cfg, &flex);
+    Ok(train::checkpoint::to_bytes(&net, None, &serde_json::json!({ "random_weights_seed": seed }))?)
 }

@@ -108,9 +108,9 @@ pub struct Args {
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
-    /// Where the point kernels of Detection Recovery run: `auto` (the GPU when a working one is
-    /// found, else the CPU with a one-line notice), `gpu` (an error without one) or `cpu`. The
-    /// results are identical.
+    /// Where the point kernels of Detection Recovery run: `auto` (a hardware GPU when a working
+    /// one is found, else the CPU with a one-line notice; a software Vulkan is skipped), `gpu`
+    /// (any adapter; an error without one) or `cpu`. The results are identical.
     #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
     device: crate::device::DeviceChoice,
     /// A score model from `hlcf fuse-fit`: it replaces the rule-based score of the LiDAR boxes

@@ -30,8 +30,9 @@ pub struct Args {
     /// Keep boxes with at least these scores (Pedestrian, Cyclist, Car): the release's values.
     #[arg(long, value_delimiter = ',', default_values_t = [0.2, 0.3, 0.3])]
     score_thresholds: Vec<f64>,
-    /// `auto` (the GPU through wgpu when a working one is found, else the CPU with a notice),
-    /// `gpu` or `cpu`.
+    /// `auto` (a hardware GPU through wgpu when a working one is found, else the CPU with a
+    /// notice; a software Vulkan such as lavapipe is skipped), `gpu` (any adapter, software
+    /// ones included) or `cpu`.
     #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
     device: crate::device::DeviceChoice,
 }

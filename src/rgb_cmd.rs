@@ -49,8 +49,9 @@ pub struct Args {
     /// ImageSets file of the frames to run; default: every frame of calib/.
     #[arg(long)]
     split: Option<PathBuf>,
-    /// `auto` (the GPU through wgpu when a working one is found, else the CPU with a notice),
-    /// `gpu` or `cpu`.
+    /// `auto` (a hardware GPU through wgpu when a working one is found, else the CPU with a
+    /// notice; a software Vulkan such as lavapipe is skipped), `gpu` (any adapter, software
+    /// ones included) or `cpu`.
     #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
     device: crate::device::DeviceChoice,
 }

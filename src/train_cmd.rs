@@ -67,14 +67,7 @@ fn training_device(choice: DeviceChoice) -> Result<(burn::tensor::Device, Arc<dy
     };
     let ctx = match choice {
         DeviceChoice::Cpu => return Ok(cpu()),
-        DeviceChoice::Gpu => crate::device::gpu_context(choice, "training")?,
-        DeviceChoice::Auto => match crate::device::gpu_context(choice, "training")? {
-            Some(ctx) if ctx.info.device_type == wgpu::DeviceType::Cpu => {
-                eprintln!("notice: the only GPU is a software one ({}); training runs on the CPU (--device gpu to use it)", ctx.describe());
-                None
-            }
-            other => other,
-        },
+        _ => crate::device::gpu_context(choice, "training")?,
     };
     let Some(ctx) = ctx else { return Ok(cpu()) };
     let device = crate::device::burn_device_on(Some(&ctx), choice)?;

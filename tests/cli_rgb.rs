@@ -104,38 +104,47 @@ fn a_bad_image_fails_its_view_alone() {
     assert!(String::from_utf8_lossy(&o.stdout).contains("2 of 4 images"), "{}", String::from_utf8_lossy(&o.stdout));
 }
 
-/// `hlcf rgb` on its default device (`auto`: the GPU when there is one) gives the CPU's
-/// detections. In CI (lavapipe) it must run on the GPU: a silent CPU fallback fails this test.
+/// `--device gpu` takes any adapter (lavapipe in CI) and gives the CPU's detections, one GPU box
+/// per CPU box; the default device (`auto`) skips a software GPU with one notice and writes the
+/// CPU's file exactly. In CI a GPU run that fell back to the CPU fails this test.
 #[test]
-fn rgb_on_the_default_device_gives_the_cpu_result() {
+fn rgb_on_the_gpu_and_on_the_default_device() {
     let d = tempfile::tempdir().unwrap();
-    let (gpu_dir, cpu_dir) = (d.path().join("auto"), d.path().join("cpu"));
-    let o = rgb(Path::new("data/sample"), &gpu_dir, &["--view", "left"]);
-    let err = String::from_utf8_lossy(&o.stderr).to_string();
-    assert!(o.status.success() && !err.contains("panicked"), "{err}");
-    if !err.contains("Faster R-CNN: Burn on the GPU (wgpu)") {
-        assert!(!testdata::in_ci(), "CI must run Faster R-CNN on the GPU (lavapipe); the CLI said:\n{err}");
-        eprintln!("SKIPPED the GPU comparison (no usable GPU here): {err}");
-        return;
-    }
-    assert!(!err.contains("notice"), "the GPU path fell back: {err}");
+    let (gpu_dir, auto_dir, cpu_dir) = (d.path().join("gpu"), d.path().join("auto"), d.path().join("cpu"));
     let o = rgb(Path::new("data/sample"), &cpu_dir, &["--view", "left", "--device", "cpu"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cpu_file = std::fs::read_to_string(cpu_dir.join("image_2/000107.txt")).unwrap();
+    let hardware = gpu::choose_adapter(gpu::AdapterPolicy::HardwareOnly, &gpu::GpuContext::adapters());
+    if let gpu::AdapterChoice::OnlySoftware(_) = hardware {
+        let o = rgb(Path::new("data/sample"), &auto_dir, &["--view", "left"]);
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success() && !err.contains("panicked"), "{err}");
+        assert!(err.contains("notice: only a software GPU was found") && err.contains("Faster R-CNN: Burn on the CPU (flex)"), "{err}");
+        assert_eq!(std::fs::read_to_string(auto_dir.join("image_2/000107.txt")).unwrap(), cpu_file, "auto on a software GPU is the CPU");
+    }
+    if testdata::in_ci() {
+        assert!(matches!(hardware, gpu::AdapterChoice::OnlySoftware(_)), "CI runs on lavapipe alone: {hardware:?}");
+    } else if gpu::GpuContext::new().is_err() {
+        eprintln!("SKIPPED the GPU comparison (no GPU adapter here)");
+        return;
+    }
+    let o = rgb(Path::new("data/sample"), &gpu_dir, &["--view", "left", "--device", "gpu"]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(o.status.success() && !err.contains("panicked"), "{err}");
+    assert!(err.contains("Faster R-CNN: Burn on the GPU (wgpu)"), "{err}");
+    assert!(!err.contains("notice"), "the GPU path fell back: {err}");
     let read = |dir: &Path| kitti::read_objects(&dir.join("image_2/000107.txt"), kitti::ScoreColumn::Required).unwrap();
     let (g, c) = (read(&gpu_dir), read(&cpu_dir));
     assert!(!c.is_empty());
     assert_eq!(g.len(), c.len(), "GPU and CPU keep different numbers of boxes");
-    let iou = |a: &kitti::Object, b: &kitti::Object| geometry::iou_2d(&a.bbox, &b.bbox);
     // boxes at the 100-box cut may swap with a near-tie: those within 1e-4 of the last are skipped
     let cut = c.iter().map(|o| o.score.unwrap()).fold(f64::INFINITY, f64::min) + 1e-4;
-    for (i, a) in c.iter().enumerate().filter(|(_, a)| a.score.unwrap() > cut) {
-        let best = g
-            .iter()
-            .filter(|b| b.kind == a.kind && (a.score.unwrap() - b.score.unwrap()).abs() <= 1e-4)
-            .map(|b| iou(a, b))
-            .fold(0.0f64, f64::max);
-        assert!(best > 0.99, "CPU box {i} ({} {:?}, score {:?}): best GPU match IoU {best:.5}", a.kind, a.bbox, a.score);
-    }
+    let kept: Vec<kitti::Object> = c.iter().filter(|a| a.score.unwrap() > cut).cloned().collect();
+    let lost = geometry::unmatched_one_to_one(&kept, &g, |a, b| {
+        let iou = geometry::iou_2d(&a.bbox, &b.bbox);
+        (a.kind == b.kind && (a.score.unwrap() - b.score.unwrap()).abs() <= 1e-4 && iou > 0.99).then_some(iou)
+    });
+    assert!(lost.is_empty(), "CPU boxes without their own GPU box: {:?}", lost.iter().map(|&i| &kept[i]).collect::<Vec<_>>());
 }
 
 /// A model config (an untrusted file) that asks for absurd sizes is refused before anything is

@@ -1,5 +1,5 @@
-//! `hlcf fuse --device`: the GPU and CPU kernels give identical fused files, and without a
-//! Vulkan driver `auto` falls back to the CPU with a one-line notice.
+//! `hlcf fuse --device`: the GPU and CPU kernels give identical fused files; `auto` skips a
+//! software GPU, and without a Vulkan driver falls back to the CPU, each with a one-line notice.
 
 mod common;
 
@@ -19,8 +19,9 @@ fn fuse(dir: &Path, out: &str, device: &str, env: &[(&str, &str)]) -> std::proce
     c.output().unwrap()
 }
 
+/// Whether this machine must have a GPU adapter (software ones count): in CI, lavapipe.
 fn gpu_expected() -> bool {
-    std::env::var_os("CI").is_some() || gpu::GpuContext::new().is_ok()
+    testdata::in_ci() || gpu::GpuContext::new().is_ok()
 }
 
 #[test]
@@ -36,14 +37,43 @@ fn gpu_and_cpu_kernels_give_identical_fused_results() {
         eprintln!("SKIPPED the GPU half: no usable GPU here (and not CI)");
         return;
     }
-    // The default device (`auto`) as users run it: on the GPU, and no call answered by the CPU twin.
-    let g = fuse(d.path(), "out_gpu", "auto", &[]);
+    // `--device gpu` takes any adapter (lavapipe in CI): on the GPU, and no call answered by the
+    // CPU twin.
+    let g = fuse(d.path(), "out_gpu", "gpu", &[]);
     let err = String::from_utf8_lossy(&g.stderr);
     assert!(g.status.success(), "{err}");
     assert!(err.contains("point kernels on") && !err.contains("notice"), "{err}");
     assert_eq!(std::fs::read_to_string(d.path().join("out_gpu/000107.txt")).unwrap(), fused);
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.path().join("out_gpu/summary.json")).unwrap()).unwrap();
     assert_eq!(summary["point_kernel_cpu_fallbacks"], 0, "the GPU kernels fell back to the CPU");
+}
+
+/// The default device takes hardware only: where the only adapter is a software one (lavapipe
+/// in CI) the kernels run on the CPU with one notice that names it and how to force it; where
+/// there is a hardware GPU they run on it.
+#[test]
+fn auto_takes_a_hardware_gpu_and_skips_a_software_one() {
+    let d = tempfile::tempdir().unwrap();
+    inputs(d.path());
+    let o = fuse(d.path(), "out", "auto", &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert_eq!(std::fs::read_to_string(d.path().join("out/000107.txt")).unwrap().lines().count(), 7);
+    let adapters = gpu::GpuContext::adapters();
+    match gpu::choose_adapter(gpu::AdapterPolicy::HardwareOnly, &adapters) {
+        gpu::AdapterChoice::OnlySoftware(names) => {
+            let notices: Vec<&str> = err.lines().filter(|l| l.starts_with("notice:")).collect();
+            assert_eq!(notices.len(), 1, "{err}");
+            assert!(notices[0].contains("only a software GPU was found") && notices[0].contains(&names[0]), "{err}");
+            assert!(notices[0].contains("point kernels run on the CPU") && notices[0].contains("--device gpu"), "{err}");
+            assert!(!err.contains("point kernels on"), "{err}");
+        }
+        gpu::AdapterChoice::Use(i) => assert!(err.contains("point kernels on"), "{:?}: {err}", adapters[i]),
+        gpu::AdapterChoice::NoAdapter => assert!(!testdata::in_ci(), "CI needs lavapipe"),
+    }
+    if testdata::in_ci() {
+        assert!(err.contains("only a software GPU was found"), "CI's only adapter is lavapipe: {err}");
+    }
 }
 
 #[test]

@@ -23,3 +23,4 @@ pub fn stereo_inputs(dir: &Path) {
     }
 }
 
+

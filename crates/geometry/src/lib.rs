@@ -11,11 +11,13 @@ mod boxes;
 mod calib;
 mod epipolar;
 mod iou;
+mod pairing;
 
 pub use boxes::{Box2d, Box3d, Class, Det2d, Det3d};
 pub use calib::{Calib, ImageSize, Mat34, View};
 pub use epipolar::{epipolar_distance, fundamental_matrix, rq3};
 pub use iou::{bev_intersection_area, bev_iou, convex_polygon_area, iou_2d, iou_3d, rotated_rect};
+pub use pairing::unmatched_one_to_one;
 
 /// Wrap an angle to [-pi, pi).
 pub fn wrap_angle(a: f64) -> f64 {

@@ -15,7 +15,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use wgpu::util::DeviceExt;
 
+mod adapter;
 mod sampling;
+pub use adapter::{choose_adapter, AdapterChoice, AdapterPolicy, AdapterSummary};
 pub use sampling::{GpuSamplingOps, SamplingGpuError};
 
 const FRUSTUM_CROP_WGSL: &str = include_str!("../../../shaders/frustum_crop.wgsl");
@@ -25,8 +27,25 @@ const WORKGROUP: u32 = 256;
 /// Dispatch at most this many workgroups; the kernels loop with a grid stride beyond.
 const MAX_WORKGROUPS: u32 = 4096;
 
+/// The native backends hlcf runs on (no GL: its compute support is too thin).
+const BACKENDS: wgpu::Backends = wgpu::Backends::VULKAN.union(wgpu::Backends::METAL).union(wgpu::Backends::DX12);
+
 #[derive(Debug)]
 pub struct GpuError(pub String);
+
+/// The start of the error [`GpuContext::open`] gives when [`AdapterPolicy::HardwareOnly`] found
+/// only software adapters: callers that fall back to the CPU say so in their own words.
+pub const SOFTWARE_ONLY: &str = "only a software GPU was found";
+
+impl GpuError {
+    fn software_only(names: Vec<String>) -> GpuError {
+        GpuError(format!("{SOFTWARE_ONLY} ({})", names.join("; ")))
+    }
+    /// Whether this is the error of a machine whose only adapters are software ones.
+    pub fn is_software_only(&self) -> bool {
+        self.0.starts_with(SOFTWARE_ONLY)
+    }
+}
 
 impl std::fmt::Display for GpuError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -47,30 +66,32 @@ pub struct GpuContext {
 }
 
 impl GpuContext {
-    /// Open the first GPU adapter of a native backend (no window, no GL), then run
+    /// Open the best GPU adapter of a native backend (no window, no GL), software ones
+    /// included ([`AdapterPolicy::Any`], what `--device gpu` asks for), then run
     /// [`GpuContext::self_check`]: a driver that miscomputes is refused.
     pub fn new() -> Result<Arc<GpuContext>, GpuError> {
-        Self::open(None)
+        Self::open(AdapterPolicy::Any, None)
     }
 
-    /// As [`GpuContext::new`], with the device's features given (`None`: what Burn needs,
-    /// [`GpuContext::features_for_burn`]). Fewer features are for the point kernels alone; the
-    /// tests open such a device to check that Burn's failure on it is an error, not a panic.
-    pub fn open(features: Option<wgpu::Features>) -> Result<Arc<GpuContext>, GpuError> {
+    /// As [`GpuContext::new`], with the adapters `policy` admits and the device's features given
+    /// (`None`: what Burn needs, [`GpuContext::features_for_burn`]). Fewer features are for the
+    /// point kernels alone; the tests open such a device to check that Burn's failure on it is
+    /// an error, not a panic.
+    pub fn open(policy: AdapterPolicy, features: Option<wgpu::Features>) -> Result<Arc<GpuContext>, GpuError> {
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
-        desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+        desc.backends = BACKENDS;
         let instance = wgpu::Instance::new(desc);
-        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
-            power_preference: wgpu::PowerPreference::HighPerformance,
-            force_fallback_adapter: false,
-            compatible_surface: None,
-            apply_limit_buckets: false,
-        }))
-        .map_err(|e| {
-            GpuError(format!(
-                "no GPU adapter ({e}): install a Vulkan driver (on Debian/Ubuntu without a GPU: mesa-vulkan-drivers, Mesa >= 25)"
-            ))
-        })?;
+        let mut adapters = pollster::block_on(instance.enumerate_adapters(BACKENDS));
+        let infos: Vec<AdapterSummary> = adapters.iter().map(|a| AdapterSummary::of(&a.get_info())).collect();
+        let adapter = match choose_adapter(policy, &infos) {
+            AdapterChoice::Use(i) => adapters.swap_remove(i),
+            AdapterChoice::OnlySoftware(names) => return Err(GpuError::software_only(names)),
+            AdapterChoice::NoAdapter => {
+                return Err(GpuError(
+                    "no GPU adapter: install a Vulkan driver (on Debian/Ubuntu without a GPU: mesa-vulkan-drivers, Mesa >= 25)".into(),
+                ))
+            }
+        };
         let info = adapter.get_info();
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -85,6 +106,20 @@ impl GpuContext {
         let ctx = Arc::new(GpuContext { instance, adapter, device, queue, info, limits });
         ctx.self_check()?;
         Ok(ctx)
+    }
+
+    /// What [`GpuContext::open`] chooses among: every adapter of the native backends, in the
+    /// drivers' order (empty without a Vulkan / Metal / DX12 driver).
+    pub fn adapters() -> Vec<AdapterSummary> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+        desc.backends = BACKENDS;
+        let instance = wgpu::Instance::new(desc);
+        pollster::block_on(instance.enumerate_adapters(BACKENDS)).iter().map(|a| AdapterSummary::of(&a.get_info())).collect()
+    }
+
+    /// Whether the device is a software rasteriser (lavapipe / llvmpipe, SwiftShader, WARP).
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
     }
 
     /// The features the device is opened with: everything the adapter offers, as Burn's own

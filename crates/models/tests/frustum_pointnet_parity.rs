@@ -218,12 +218,13 @@ fn missing_or_misshaped_weights_are_named() {
 }
 
 /// The same modules (the tiny layout, identical random weights, BatchNorm statistics set to
-/// non-trivial values) on wgpu and on flex, on the fixture's real frustums with the reference's
-/// draws: every output within 1e-4. With the release parity on flex above, this ties wgpu to
+/// non-trivial values) on wgpu with the GPU sampling ops and on flex with their CPU twin, on the
+/// fixture's real frustums with seeded draws: the same farthest-point choices (so the same
+/// masks and draws) and every output within 1e-4. With the release parity on flex above, this ties wgpu to
 /// the release.
 #[test]
 fn tiny_network_gives_the_same_outputs_on_wgpu_and_flex() {
-    let Some(device) = common::wgpu_device() else { return };
+    let Some((ctx, device)) = common::wgpu_context() else { return };
     let cfg = FrustumPointNetConfig::tiny();
     let flex = Device::flex();
     let cpu = FrustumPointNet::new_random(cfg.clone(), &flex, Arc::new(CpuSamplingOps)).unwrap();
@@ -250,14 +251,17 @@ fn tiny_network_gives_the_same_outputs_on_wgpu_and_flex() {
         }
     }
     std::fs::write(&path, common::safetensors_bytes(&tensors)).unwrap();
-    let load = |d: &Device| {
+    let load = |d: &Device, ops: Arc<dyn SamplingOps + Send + Sync>| {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
         let mut net = models::frustum_pointnet::FrustumPointNetNet::init(&cfg, d);
         let mut store = SafetensorsStore::from_file(&path);
         net.load_from(&mut store).unwrap();
-        FrustumPointNet::from_modules(cfg.clone(), net, d, Arc::new(CpuSamplingOps)).unwrap()
+        FrustumPointNet::from_modules(cfg.clone(), net, d, ops).unwrap()
     };
-    let (a, b) = (load(&flex), load(&device));
+    // the GPU as a GPU user runs it: the network on wgpu, the PointNet++ point ops (farthest
+    // point sampling, ball query, three-NN) in WGSL on the same device
+    let gpu_ops = Arc::new(gpu::GpuSamplingOps::new(ctx));
+    let (a, b) = (load(&flex, Arc::new(CpuSamplingOps)), load(&device, gpu_ops.clone()));
     let f = fixture(Some(&WGPU_SUBSET));
     let frustums: Vec<&[[f32; 5]]> = f.frustums.iter().map(|v| v.as_slice()).collect();
     let run = |m: &FrustumPointNet| {
@@ -265,6 +269,10 @@ fn tiny_network_gives_the_same_outputs_on_wgpu_and_flex() {
         m.forward(&frustums, f.one_hot.clone(), &mut draws).expect("forward")
     };
     let (x, y) = (run(&a), run(&b));
+    assert_eq!(gpu_ops.fallbacks(), 0, "the GPU sampling ops fell back to their CPU twin");
+    for (k, (p, q)) in x.levels.iter().zip(&y.levels).enumerate() {
+        assert_eq!(p.fps, q.fps, "level {k}: farthest point sampling chose other points on the GPU");
+    }
     assert_eq!(x.mask, y.mask, "object masks");
     assert_eq!(x.object_points, y.object_points, "the same draws");
     for (name, p, q) in [

@@ -316,7 +316,7 @@ fn a_gpu_failure_is_an_error_not_a_panic() {
     if wgpu_device().is_none() {
         return;
     }
-    let ctx = gpu::GpuContext::open(Some(burn::tensor::wgpu::wgpu::Features::empty())).unwrap();
+    let ctx = gpu::GpuContext::open(gpu::AdapterPolicy::Any, Some(burn::tensor::wgpu::wgpu::Features::empty())).unwrap();
     if !ctx.adapter.features().contains(burn::tensor::wgpu::wgpu::Features::TIMESTAMP_QUERY) {
         eprintln!("SKIPPED: this adapter has no timestamp queries, so a featureless device does not fail");
         return;

@@ -4,15 +4,17 @@
 pub use testdata::rel_err;
 pub use testdata::safetensors::{parse_safetensors, read_safetensors, safetensors_bytes, St};
 
-/// A wgpu device, or: in CI a loud failure, elsewhere a printed skip. Built as the CLI builds
-/// it: the process's `gpu::GpuContext` handed to Burn (`models::burn_device_on`), so these tests
-/// run the path users take, not Burn's own device.
-pub fn wgpu_device() -> Option<burn::tensor::Device> {
+/// The process's GPU context and the Burn device on it, or: in CI a loud failure, elsewhere a
+/// printed skip. Built as the CLI builds it under `--device gpu`: a `gpu::GpuContext` on any
+/// adapter (lavapipe in CI) handed to Burn (`models::burn_device_on`), so these tests run the
+/// path users take, not Burn's own device.
+pub fn wgpu_context() -> Option<(std::sync::Arc<gpu::GpuContext>, burn::tensor::Device)> {
     use std::sync::OnceLock;
-    static DEV: OnceLock<Option<burn::tensor::Device>> = OnceLock::new();
-    let open = || -> Result<burn::tensor::Device, String> {
+    static DEV: OnceLock<Option<(std::sync::Arc<gpu::GpuContext>, burn::tensor::Device)>> = OnceLock::new();
+    let open = || -> Result<(std::sync::Arc<gpu::GpuContext>, burn::tensor::Device), String> {
         let ctx = gpu::GpuContext::new().map_err(|e| e.to_string())?;
-        models::burn_device_on(&ctx).map_err(|e| e.to_string())
+        let dev = models::burn_device_on(&ctx).map_err(|e| e.to_string())?;
+        Ok((ctx, dev))
     };
     DEV.get_or_init(|| match open() {
         Ok(d) => Some(d),
@@ -23,6 +25,11 @@ pub fn wgpu_device() -> Option<burn::tensor::Device> {
         }
     })
     .clone()
+}
+
+/// The Burn device of [`wgpu_context`].
+pub fn wgpu_device() -> Option<burn::tensor::Device> {
+    wgpu_context().map(|(_, d)| d)
 }
 
 /// The stock key list (name, shape) of mmdet3d's KITTI 3-class PointPillars.
