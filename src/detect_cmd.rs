@@ -1,4 +1,4 @@
-//! `hlcf detect`: from raw sensors to fused boxes in one pass (issue 14, work in progress).
+//! `hlcf detect`: from raw sensors to fused boxes in one pass; `hlcf bench`: its speed table.
 //!
 //! Per frame of the split: PointPillars on the FOV- and range-cropped sweep, Faster R-CNN on
 //! image_2 and image_3, then the fusion of `hlcf fuse` (the same `Fuser`, the same config). The
@@ -28,9 +28,10 @@ use std::time::Instant;
 /// The networks' weights and settings (`hlcf detect` and `hlcf bench`).
 #[derive(clap::Args)]
 pub struct NetArgs {
-    /// PointPillars weights (mmdet3d .pth or weights_convert's .safetensors).
+    /// PointPillars weights (mmdet3d .pth or weights_convert's .safetensors); required but with
+    /// `hlcf bench --random-weights`.
     #[arg(long)]
-    lidar_weights: PathBuf,
+    lidar_weights: Option<PathBuf>,
     /// PointPillars model config (JSON); default: the stock KITTI 3-class model.
     #[arg(long)]
     lidar_model_config: Option<PathBuf>,
@@ -40,9 +41,10 @@ pub struct NetArgs {
     /// Keep LiDAR boxes with at least these scores (Pedestrian, Cyclist, Car), as `hlcf lidar`.
     #[arg(long, value_delimiter = ',', default_values_t = [0.2, 0.3, 0.3])]
     lidar_score_thresholds: Vec<f64>,
-    /// Faster R-CNN weights (mmdet .pth or .safetensors).
+    /// Faster R-CNN weights (mmdet .pth or .safetensors); required but with `hlcf bench
+    /// --random-weights`.
     #[arg(long)]
-    rgb_weights: PathBuf,
+    rgb_weights: Option<PathBuf>,
     /// Faster R-CNN model config (JSON); default: the release's.
     #[arg(long)]
     rgb_model_config: Option<PathBuf>,
@@ -58,15 +60,18 @@ pub struct NetArgs {
     /// Override a fusion configuration key (repeatable), as `hlcf fuse --set`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
-    /// `auto` (the GPU when a working one is found, else the CPU), `gpu` or `cpu`: one device
-    /// for the networks and the point kernels.
+    /// `auto` (a hardware GPU when a working one is found, else the CPU; a software Vulkan such
+    /// as lavapipe is skipped), `gpu` (any adapter) or `cpu`: one device for the networks and
+    /// the point kernels.
     #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
     device: crate::device::DeviceChoice,
 }
 
 impl NetArgs {
     fn inputs(&self) -> Vec<&Path> {
-        let mut v = vec![self.lidar_weights.as_path(), self.rgb_weights.as_path()];
+        let mut v: Vec<&Path> = Vec::new();
+        v.extend(self.lidar_weights.as_deref());
+        v.extend(self.rgb_weights.as_deref());
         v.extend(self.lidar_model_config.as_deref());
         v.extend(self.rgb_model_config.as_deref());
         v.extend(self.localizer.as_deref());
@@ -117,8 +122,40 @@ struct Networks {
     loc: Box<dyn Localizer>,
 }
 
+/// Where the networks' weights come from: the files of `NetArgs`, or seeded random values in
+/// each model's keys and shapes (`hlcf bench --random-weights`: timing without checkpoints).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum WeightSource<'a> {
+    Files,
+    /// The seed and the localizer's layout (`None`: the geometric baseline).
+    Random(u64, Option<&'a str>),
+}
+
+/// A network's weights as safetensors bytes and a name for messages: the file given (checked
+/// against `model`'s key list, or `keys`), or random ones in that key list.
+fn net_weights(
+    source: WeightSource<'_>,
+    file: Option<&Path>,
+    flag: &str,
+    model: weights_convert::Model,
+    keys: Option<&Path>,
+) -> Result<(Vec<u8>, String)> {
+    match (source, file) {
+        (WeightSource::Files, Some(p)) => Ok((crate::device::weights_bytes(p, model, keys)?, p.display().to_string())),
+        (WeightSource::Files, None) => bail!("{flag} is required"),
+        (WeightSource::Random(..), Some(p)) => bail!("--random-weights replaces {flag} ({} given)", p.display()),
+        (WeightSource::Random(seed, _), None) => {
+            let contract = match keys {
+                Some(k) => model.contract_from_file(k).map_err(|e| anyhow::anyhow!("{e}"))?,
+                None => model.contract(),
+            };
+            Ok((weights_convert::random_weights(&contract, seed), format!("random weights (seed {seed}) of {}", model.cli_name())))
+        }
+    }
+}
+
 impl Networks {
-    fn load(a: &NetArgs, choice: crate::device::DeviceChoice) -> Result<Self> {
+    fn load(a: &NetArgs, choice: crate::device::DeviceChoice, source: WeightSource<'_>) -> Result<Self> {
         let lidar_thresholds: [f64; 3] = a
             .lidar_score_thresholds
             .as_slice()
@@ -132,22 +169,37 @@ impl Networks {
             None => models::PointPillarsConfig::kitti_3class(),
         };
         let range = pp_config.point_cloud_range;
-        let pp_bytes = crate::device::pointpillars_weights(&a.lidar_weights, a.lidar_keys.as_deref())?;
+        let (pp_bytes, pp_what) = net_weights(
+            source,
+            a.lidar_weights.as_deref(),
+            "--lidar-weights",
+            weights_convert::Model::PointPillarsKitti3Class,
+            a.lidar_keys.as_deref(),
+        )?;
         let pp = models::PointPillars::load_bytes(pp_config, pp_bytes, &device)
             .map_err(|e| crate::panics::with_quiet(e.into()))
-            .with_context(|| format!("loading {}", a.lidar_weights.display()))?;
+            .with_context(|| format!("loading {pp_what}"))?;
         let rgb_config = match &a.rgb_model_config {
             Some(p) => FasterRcnnConfig::from_json_file(p)?,
             None => FasterRcnnConfig::release(),
         };
         let classes = crate::rgb_cmd::classes_of(&rgb_config)?;
-        let rgb_bytes = crate::device::weights_bytes(&a.rgb_weights, crate::rgb_cmd::contract_of(&rgb_config), a.rgb_keys.as_deref())?;
-        let frcnn = FasterRcnn::load_bytes(rgb_config, rgb_bytes, &a.rgb_weights.display().to_string(), &device)
-            .map_err(|e| crate::panics::with_quiet(e.into()))?;
+        let (rgb_bytes, rgb_what) =
+            net_weights(source, a.rgb_weights.as_deref(), "--rgb-weights", crate::rgb_cmd::contract_of(&rgb_config), a.rgb_keys.as_deref())?;
+        let frcnn =
+            FasterRcnn::load_bytes(rgb_config, rgb_bytes, &rgb_what, &device).map_err(|e| crate::panics::with_quiet(e.into()))?;
         let ops = crate::device::point_ops_on(gpu.as_ref());
-        let loc: Box<dyn Localizer> = match &a.localizer {
-            Some(p) => Box::new(crate::device::frustum_localizer(p, gpu.as_ref(), choice)?),
-            None => Box::new(GeometricBaseline::default()),
+        let loc: Box<dyn Localizer> = match (source, &a.localizer) {
+            (WeightSource::Files, Some(p)) => Box::new(crate::device::frustum_localizer(p, gpu.as_ref(), choice)?),
+            (WeightSource::Files, None) => Box::new(GeometricBaseline::default()),
+            (WeightSource::Random(..), Some(p)) => bail!("--random-weights replaces --localizer ({} given)", p.display()),
+            (WeightSource::Random(_, None), None) => Box::new(GeometricBaseline::default()),
+            (WeightSource::Random(seed, Some(layout)), None) => {
+                let cfg = crate::device::localizer_config(layout)?;
+                let bytes = crate::device::random_localizer_bytes(&cfg, seed)?;
+                let what = format!("random weights (seed {seed}) of the {layout} layout");
+                Box::new(crate::device::frustum_localizer_from_bytes(cfg, bytes, &what, gpu.as_ref(), choice)?)
+            }
         };
         eprintln!(
             "networks on {}",
@@ -397,7 +449,7 @@ pub fn run(args: Args) -> Result<()> {
     inputs.extend(args.split.as_deref());
     kitti::guard_output_dir(&args.out, Some(&args.data), &inputs).context("--out")?;
     let cfg = crate::fuse_cmd::fusion_config(args.nets.config.as_deref(), false, &args.nets.set)?;
-    let nets = Networks::load(&args.nets, args.nets.device)?;
+    let nets = Networks::load(&args.nets, args.nets.device, WeightSource::Files)?;
     let device = nets.device.clone();
     // the output folders once the networks are loaded: a bad checkpoint leaves nothing behind
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
@@ -577,6 +629,16 @@ pub struct BenchArgs {
     /// Also write the table as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Time the full-size networks (or those of the model configs given) with seeded random
+    /// weights instead of checkpoints: PointPillars, Faster R-CNN and the release-width Frustum
+    /// PointNet localizer. The arithmetic is the trained networks'; the detections are
+    /// meaningless.
+    #[arg(long, value_name = "SEED")]
+    random_weights: Option<u64>,
+    /// With --random-weights, the localizer's layout: `release`, `tiny`, or `none` (the
+    /// geometric baseline).
+    #[arg(long, default_value = "release", value_name = "LAYOUT")]
+    random_localizer: String,
 }
 
 /// The paper's speed table rows: (stage key, what it is).
@@ -608,7 +670,9 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         kitti::guard_output_file(j, Some(&args.data), &args.nets.inputs()).context("--json")?;
     }
     let cfg = crate::fuse_cmd::fusion_config(args.nets.config.as_deref(), false, &args.nets.set)?;
-    let nets = Networks::load(&args.nets, args.nets.device)?;
+    let layout = (args.random_localizer != "none").then_some(args.random_localizer.as_str());
+    let source = args.random_weights.map_or(WeightSource::Files, |seed| WeightSource::Random(seed, layout));
+    let nets = Networks::load(&args.nets, args.nets.device, source)?;
     let pipe = Pipeline {
         root: &root,
         nets: &nets,
@@ -635,6 +699,13 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         "hlcf bench: {} frames on the {device} (warm-up excluded), {fps:.2} frames/s",
         args.frames
     );
+    let weights = match args.random_weights {
+        Some(seed) => {
+            println!("weights: random (seed {seed}): the times are the networks', the detections are meaningless");
+            format!("random (seed {seed})")
+        }
+        None => "checkpoints".to_string(),
+    };
     println!("| stage | mean ms | p95 ms |");
     println!("| --- | --- | --- |");
     let mut rows = serde_json::Map::new();
@@ -654,7 +725,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     }
     if let Some(j) = &args.json {
         let v =
-            json!({ "device": device, "frames": args.frames, "frames_per_s": fps, "stages": rows, "views_without_image": missing_views });
+            json!({ "device": device, "weights": weights, "frames": args.frames, "frames_per_s": fps, "stages": rows, "views_without_image": missing_views });
         kitti::write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
     }
     Ok(())

@@ -8,6 +8,7 @@ mod device;
 mod eval_cmd;
 mod fuse_cmd;
 mod fuse_fit_cmd;
+mod gpu_check_cmd;
 mod info_cmd;
 mod lidar_cmd;
 mod panics;
@@ -34,7 +35,7 @@ enum Command {
     Lidar(lidar_cmd::Args),
     /// The RGB branch alone: Faster R-CNN (mmdet weights) on image_2 / image_3 of a KITTI root.
     Rgb(rgb_cmd::Args),
-    /// Raw sensors to fused boxes: PointPillars, Faster R-CNN on both images, the fusion (work in progress).
+    /// Raw sensors to fused boxes: PointPillars, Faster R-CNN on both images, the fusion.
     Detect(detect_cmd::Args),
     /// The paper's speed table: the whole pipeline on real frames, per stage and frames/s.
     Bench(detect_cmd::BenchArgs),
@@ -46,6 +47,8 @@ enum Command {
     FuseFit(fuse_fit_cmd::Args),
     /// Train the Frustum PointNet localizer on KITTI ground truth, for `hlcf fuse --localizer`.
     TrainLocalizer(train_cmd::Args),
+    /// Each network on the GPU against the CPU on one frame (random weights): errors and times.
+    GpuCheck(gpu_check_cmd::Args),
 }
 
 fn main() {
@@ -55,6 +58,7 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    device::software_vulkan_defaults();
     // A fixed mmap threshold: glibc otherwise raises it (up to 32 MiB) each time a large block
     // is freed, so that over the first frames ever more of the networks' buffers move from
     // mmap into the heap, and a long run's memory steps up for a while before it is flat.
@@ -77,6 +81,7 @@ fn main() {
         Command::Fuse(a) => fuse_cmd::run(a),
         Command::FuseFit(a) => fuse_fit_cmd::run(a),
         Command::TrainLocalizer(a) => train_cmd::run(a),
+        Command::GpuCheck(a) => gpu_check_cmd::run(a),
     };
     if let Err(e) = res {
         eprintln!("error: {e:#}");

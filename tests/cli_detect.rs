@@ -202,8 +202,9 @@ fn memory_stays_flat_over_100_frames() {
     assert!((b - a).abs() <= 0.05 * a, "resident memory grew from {a:.1} MB after 10 frames to {b:.1} MB after 100");
 }
 
-/// `hlcf bench` on the shipped frame, on the CPU and on the default device (wgpu in CI): the
-/// paper's stages with mean and p95, frames/s, and the JSON.
+/// `hlcf bench` on the shipped frame, on the CPU and on the default device: the paper's stages
+/// with mean and p95, frames/s, and the JSON. The default device takes a hardware GPU only: in
+/// CI (lavapipe alone) it is the CPU, with the notice. (`--device gpu` runs in `gpu_check.rs`.)
 #[test]
 fn bench_prints_the_speed_table() {
     let d = tempfile::tempdir().unwrap();
@@ -229,10 +230,45 @@ fn bench_prints_the_speed_table() {
         }
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
         assert!(v["frames_per_s"].as_f64().unwrap() > 0.0);
+        assert_eq!(v["weights"], "checkpoints");
         if device.is_none() && testdata::in_ci() {
-            assert_eq!(v["device"], "GPU (wgpu)", "CI must run the pipeline on lavapipe: {err}");
+            assert_eq!(v["device"], "CPU", "the default device skips lavapipe: {err}");
+            assert!(err.contains("notice: only a software GPU was found"), "{err}");
         }
     }
+}
+
+/// `--random-weights SEED` times the networks without checkpoint files (here the tiny layouts'
+/// key lists), says that its detections mean nothing, and cannot be mixed with weight files.
+#[test]
+fn bench_with_random_weights_needs_no_checkpoint() {
+    let d = tempfile::tempdir().unwrap();
+    let json = d.path().join("random.json");
+    let tiny = [
+        "--lidar-model-config", &format!("{PP}/tiny_config.json"), "--lidar-keys", &format!("{PP}/tiny_keys.tsv"),
+        "--rgb-model-config", &format!("{FR}/tiny_config.json"), "--rgb-keys", &format!("{FR}/tiny_keys.tsv"),
+    ]
+    .map(String::from);
+    let o = run(hlcf(&["bench", "--data", "data/sample", "--device", "cpu", "--frames", "1", "--random-weights", "5"])
+        .args(["--random-localizer", "tiny"])
+        .args(&tiny)
+        .arg("--json")
+        .arg(&json));
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{err}");
+    assert!(out.contains("weights: random (seed 5)") && out.contains("meaningless"), "{out}");
+    assert!(err.contains("localizer: Frustum PointNet (random weights (seed 5) of the tiny layout)"), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["weights"], "random (seed 5)");
+    // random weights replace the files: both at once is an error naming the flag
+    let o = run(hlcf(&["bench", "--data", "data/sample", "--device", "cpu", "--random-weights", "5", "--lidar-weights", &format!("{PP}/tiny.pth")])
+        .args(&tiny));
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--random-weights replaces --lidar-weights"), "{}", String::from_utf8_lossy(&o.stderr));
+    // without either, the weights are required
+    let o = run(&mut hlcf(&["bench", "--data", "data/sample", "--device", "cpu"]));
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--lidar-weights is required"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 /// `--viz DIR` draws each frame as `hlcf viz` does.
