@@ -1,0 +1,33 @@
+//! `tools/gpu_check.sh --tiny`: the GPU check a machine with a real GPU runs (there with the
+//! full-size networks), here with the tiny networks on whatever adapter there is (lavapipe in
+//! CI), so that the script, `hlcf gpu-check` and `hlcf bench --device gpu` cannot rot.
+
+use std::process::Command;
+
+#[test]
+fn the_gpu_check_passes_with_the_tiny_networks() {
+    if !testdata::in_ci() && gpu::GpuContext::new().is_err() {
+        eprintln!("SKIPPED: no GPU adapter here (and not CI)");
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("check.md");
+    let o = Command::new("bash")
+        .current_dir(testdata::repo())
+        .args(["tools/gpu_check.sh", "--tiny", "--bin", env!("CARGO_BIN_EXE_hlcf"), "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let table = std::fs::read_to_string(&out).unwrap_or_default();
+    assert!(o.status.success(), "{}\n{table}", String::from_utf8_lossy(&o.stderr));
+    for net in ["## PointPillars", "## Faster R-CNN (both views)", "## Frustum PointNet localizer"] {
+        assert!(table.contains(net), "no {net:?} in\n{table}");
+    }
+    assert_eq!(table.matches(": PASS").count(), 3, "{table}");
+    assert!(table.contains("every network: the GPU gives the CPU's outputs"), "{table}");
+    for step in ["### gpu-check (exit 0", "### bench-gpu (exit 0", "### bench-cpu (exit 0"] {
+        assert!(table.contains(step), "no {step:?} in\n{table}");
+    }
+    assert!(table.contains("on the GPU (wgpu)") && table.contains("on the CPU (warm-up excluded)"), "{table}");
+    assert!(table.contains("random (seed 1)"), "{table}");
+}
