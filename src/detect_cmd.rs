@@ -590,6 +590,8 @@ pub fn run(args: Args) -> Result<()> {
             "peak_every_10_frames": peak_every_10,
         },
         "device": if crate::device::is_gpu(&device) { "gpu" } else { "cpu" },
+        // calls of the GPU point kernels that their CPU twin answered (0 on a working GPU)
+        "point_kernel_cpu_fallbacks": nets.ops.fallbacks(),
         "localizer": args.nets.localizer.as_ref().map_or("geometric_baseline".to_string(), |p| format!("frustum_pointnet:{}", p.display())),
         "config": cfg.to_toml_string(),
     });

@@ -271,6 +271,59 @@ fn bench_with_random_weights_needs_no_checkpoint() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--lidar-weights is required"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// `hlcf detect --device gpu` (lavapipe in CI) runs the networks and the point kernels on the
+/// GPU, without a fallback, and its branches give the CPU's boxes: one GPU box for each CPU box
+/// of the LiDAR branch (3D IoU > 0.99, score within 1e-4) and of both views (2D IoU > 0.99; the
+/// boxes at the 100-box cut may trade places with a near-tie and are left out).
+#[test]
+fn detect_on_the_gpu_gives_the_cpu_branches() {
+    if !testdata::in_ci() && gpu::GpuContext::new().is_err() {
+        eprintln!("SKIPPED: no GPU adapter here (and not CI)");
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let (cpu, gpu_out) = (d.path().join("cpu"), d.path().join("gpu"));
+    run(hlcf(&[]).args(detect_args("data/sample", "data/sample/ImageSets/sample.txt", cpu.to_str().unwrap())).arg("--keep-branches"));
+    let mut args = detect_args("data/sample", "data/sample/ImageSets/sample.txt", gpu_out.to_str().unwrap());
+    let dev = args.iter().position(|a| a == "--device").unwrap();
+    args[dev + 1] = "gpu".into();
+    let o = run(hlcf(&[]).args(args).arg("--keep-branches"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("networks on the GPU (wgpu)") && err.contains("point kernels on") && !err.contains("notice"), "{err}");
+    let calib = kitti::read_calib(&testdata::repo().join("data/sample/training/calib/000107.txt")).unwrap();
+    let read = |dir: &Path, branch: &str| kitti::read_objects(&dir.join("branches").join(branch).join("000107.txt"), kitti::ScoreColumn::Required).unwrap();
+    let (c, g) = (read(&cpu, "lidar"), read(&gpu_out, "lidar"));
+    assert!(!c.is_empty());
+    assert_eq!(c.len(), g.len(), "LiDAR branch");
+    let lost = geometry::unmatched_one_to_one(&c, &g, |a, b| {
+        let iou = geometry::iou_3d(&a.box3d(&calib), &b.box3d(&calib));
+        (a.kind == b.kind && iou > 0.99 && (a.score.unwrap() - b.score.unwrap()).abs() <= 1e-4).then_some(iou)
+    });
+    assert!(lost.is_empty(), "LiDAR boxes without their GPU twin: {lost:?}");
+    for view in ["image_2", "image_3"] {
+        let (c, g) = (read(&cpu, view), read(&gpu_out, view));
+        assert_eq!(c.len(), g.len(), "{view}");
+        let cut = c.iter().map(|o| o.score.unwrap()).fold(f64::INFINITY, f64::min) + 1e-4;
+        let kept: Vec<kitti::Object> = c.iter().filter(|a| a.score.unwrap() > cut).cloned().collect();
+        // the same box: IoU > 0.99, or (a box clipped to a line on the image border has no area)
+        // every corner within 0.01 px
+        let same = |a: &kitti::Object, b: &kitti::Object| {
+            let (p, q) = (&a.bbox, &b.bbox);
+            let corners = [p.x1 - q.x1, p.y1 - q.y1, p.x2 - q.x2, p.y2 - q.y2].iter().fold(0.0f64, |m, d| m.max(d.abs()));
+            let iou = geometry::iou_2d(p, q);
+            (iou > 0.99 || corners <= 0.01).then_some(iou.max(1.0 - corners))
+        };
+        let lost = geometry::unmatched_one_to_one(&kept, &g, |a, b| {
+            (a.kind == b.kind && (a.score.unwrap() - b.score.unwrap()).abs() <= 1e-4).then(|| same(a, b)).flatten()
+        });
+        assert!(lost.is_empty(), "{view}: boxes without their GPU twin: {:?}", lost.iter().map(|&i| &kept[i]).collect::<Vec<_>>());
+    }
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(gpu_out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["detected"], 1, "{summary}");
+    assert_eq!(summary["point_kernel_cpu_fallbacks"], 0, "the GPU point kernels fell back to the CPU");
+}
+
 /// `--viz DIR` draws each frame as `hlcf viz` does.
 #[test]
 fn viz_draws_each_frame() {

@@ -91,6 +91,32 @@ fn trains_writes_its_files_and_reports_the_bad_frame() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("started with"));
 }
 
+/// `--device gpu`: one epoch of the tiny network trains on the GPU (Burn's autodiff on wgpu, the
+/// WGSL sampling ops) to a finite loss and a checkpoint. (Its dropout draws come from the GPU's
+/// generator, so its losses are not the CPU's.) Maintainer-only (`cargo test --release
+/// --workspace --test cli_train_localizer -- --ignored`): on lavapipe the backward's kernels take
+/// 412 s to compile on a cold cache after the rest of the suite (2026-12-18, 2-core VM): more
+/// than half of all other tests together.
+#[test]
+#[ignore]
+fn trains_on_the_gpu() {
+    if !testdata::in_ci() && gpu::GpuContext::new().is_err() {
+        eprintln!("SKIPPED: no GPU adapter here (and not CI)");
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    root_with_a_bad_frame(d.path());
+    let mut c = Command::new(env!("CARGO_BIN_EXE_hlcf"));
+    c.current_dir(d.path()).args(["train-localizer", "--data", "kitti", "--split", "val.txt", "--val-split", "val.txt", "--out", "gpu"]);
+    c.args(["--device", "gpu", "--net", "tiny", "--batch", "32", "--warmup", "3", "--epochs", "1"]);
+    let err = ok(c.output().unwrap());
+    assert!(!err.contains("on the CPU (flex)") && !err.contains("notice"), "{err}");
+    let m = metrics(&d.path().join("gpu"));
+    assert_eq!(m.len(), 1);
+    assert!(m[0]["loss"].as_f64().unwrap().is_finite(), "{m:?}");
+    assert!(d.path().join("gpu/last.safetensors").is_file());
+}
+
 /// SIGKILL as soon as the first epoch's checkpoint is there, then `--resume`: the run ends with
 /// the same metrics and the same final weights as an uninterrupted run.
 #[test]

@@ -49,6 +49,37 @@ fn fuse_runs_the_frustum_pointnet_and_is_deterministic() {
     assert_eq!(std::fs::read_to_string(d.path().join("b/000107.txt")).unwrap(), fused);
 }
 
+/// `--device gpu` (lavapipe in CI) runs the release-width localizer on the GPU with the WGSL
+/// sampling ops and point kernels, none answered by its CPU twin (each would print a notice), and
+/// gives the CPU run's fused boxes, one for one (3D IoU > 0.99, score within 1e-4).
+#[test]
+fn the_localizer_on_the_gpu_gives_the_cpu_boxes() {
+    if !testdata::in_ci() && gpu::GpuContext::new().is_err() {
+        eprintln!("SKIPPED: no GPU adapter here (and not CI)");
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    inputs(d.path());
+    let c = fuse(d.path(), "cpu", "cpu", &fixture());
+    assert!(c.status.success(), "{}", String::from_utf8_lossy(&c.stderr));
+    let g = fuse(d.path(), "gpu", "gpu", &fixture());
+    let err = String::from_utf8_lossy(&g.stderr);
+    assert!(g.status.success(), "{err}");
+    assert!(err.contains("localizer: Frustum PointNet") && err.contains("on the GPU (wgpu)") && !err.contains("notice"), "{err}");
+    let s = summary(&d.path().join("gpu"));
+    assert_eq!(s["point_kernel_cpu_fallbacks"], 0, "{s}");
+    assert!(s["total"]["frustums_kept"].as_u64().unwrap() >= 2, "{s}");
+    let calib = kitti::read_calib(&testdata::repo().join("data/sample/training/calib/000107.txt")).unwrap();
+    let read = |sub: &str| kitti::read_objects(&d.path().join(sub).join("000107.txt"), kitti::ScoreColumn::Required).unwrap();
+    let (cb, gb) = (read("cpu"), read("gpu"));
+    assert_eq!(cb.len(), gb.len(), "fused boxes");
+    let lost = geometry::unmatched_one_to_one(&cb, &gb, |a, b| {
+        let iou = geometry::iou_3d(&a.box3d(&calib), &b.box3d(&calib));
+        (a.kind == b.kind && iou > 0.99 && (a.score.unwrap() - b.score.unwrap()).abs() <= 1e-4).then_some(iou)
+    });
+    assert!(lost.is_empty(), "fused boxes without their GPU twin: {:?}", lost.iter().map(|&i| &cb[i]).collect::<Vec<_>>());
+}
+
 /// A truncated or missing checkpoint is one clear error naming the file, before any frame.
 #[test]
 fn bad_localizer_weights_are_an_error_naming_the_file() {

@@ -63,6 +63,8 @@ if [ "$tiny" = 1 ]; then
   # the tiny localizer is in the check above; the bench's Detection Recovery takes the baseline
   nets+=(--random-localizer none)
   frames=2
+  # lavapipe compiles every kernel on the CPU: minutes on a cold cache
+  limits=(900 300 300)
 else
   # the bundle: hlcf.xz, sample/, vulkan/ beside this script
   cd "$here"
@@ -76,6 +78,8 @@ else
   nets=()
   check_nets=()
   frames=20
+  # within 8 minutes in all on one H100-class GPU
+  limits=(240 150 90)
   # The Vulkan loader: the system's, else the bundled one.
   if ! ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1'; then
     lib=$(dirname "$(find "$here/vulkan" -name 'libvulkan.so.1' 2>/dev/null | head -1)")
@@ -107,9 +111,9 @@ step() { # step NAME TIMEOUT_S CMD...: run, keep its stdout for the table, say h
 
 { echo "# hlcf GPU check"; echo; echo "$(date -u '+%Y-%m-%d %H:%M UTC'), $(uname -n), $(nproc) CPU cores"
   echo; echo "$("$bin" --version)$([ "$tiny" = 1 ] && echo ', tiny networks')"; } > "$tmp/table.md"
-step gpu-check 420 "$bin" gpu-check --data "$data" --frame 000107 "${check_nets[@]}" --json "$tmp/gpu_check.json"
-step bench-gpu 150 "$bin" bench --data "$data" --random-weights 1 --device gpu --frames "$frames" "${nets[@]}"
-step bench-cpu 150 "$bin" bench --data "$data" --random-weights 1 --device cpu --frames 2 "${nets[@]}"
+step gpu-check "${limits[0]}" "$bin" gpu-check --data "$data" --frame 000107 "${check_nets[@]}" --json "$tmp/gpu_check.json"
+step bench-gpu "${limits[1]}" "$bin" bench --data "$data" --random-weights 1 --device gpu --frames "$frames" "${nets[@]}"
+step bench-cpu "${limits[2]}" "$bin" bench --data "$data" --random-weights 1 --device cpu --frames 2 "${nets[@]}"
 cp "$tmp/table.md" "$out"
 echo "written: $out" >&2
 exit $status
