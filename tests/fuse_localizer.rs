@@ -49,10 +49,15 @@ fn fuse_runs_the_frustum_pointnet_and_is_deterministic() {
     assert_eq!(std::fs::read_to_string(d.path().join("b/000107.txt")).unwrap(), fused);
 }
 
-/// `--device gpu` (lavapipe in CI) runs the release-width localizer on the GPU with the WGSL
-/// sampling ops and point kernels, none answered by its CPU twin (each would print a notice), and
-/// gives the CPU run's fused boxes, one for one (3D IoU > 0.99, score within 1e-4).
+/// `--device gpu` runs the release-width localizer on the GPU with the WGSL sampling ops and
+/// point kernels, none answered by its CPU twin (each would print a notice), and gives the CPU
+/// run's fused boxes, one for one (3D IoU > 0.99, score within 1e-4). Maintainer-only (`--
+/// --ignored`): on lavapipe the release width's kernels took 234 s to compile in a cold CI run
+/// (2026-12-18, 2-core VM), which put CI past its 45 minutes; the tiny localizer runs on the GPU
+/// in `gpu_check.rs` and in the models' parity tests, and `hlcf gpu-check` runs the release
+/// width on a real GPU.
 #[test]
+#[ignore]
 fn the_localizer_on_the_gpu_gives_the_cpu_boxes() {
     if !testdata::in_ci() && gpu::GpuContext::new().is_err() {
         eprintln!("SKIPPED: no GPU adapter here (and not CI)");

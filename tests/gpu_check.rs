@@ -31,3 +31,18 @@ fn the_gpu_check_passes_with_the_tiny_networks() {
     assert!(table.contains("on the GPU (wgpu)") && table.contains("on the CPU (warm-up excluded)"), "{table}");
     assert!(table.contains("random (seed 1)"), "{table}");
 }
+
+/// Without any Vulkan driver the check is one error saying so, not a panic or a CPU run.
+#[test]
+fn without_a_driver_the_check_says_so() {
+    let o = Command::new(env!("CARGO_BIN_EXE_hlcf"))
+        .current_dir(testdata::repo())
+        .args(["gpu-check", "--data", "data/sample"])
+        .env("VK_ICD_FILENAMES", "/nonexistent.json")
+        .env("VK_DRIVER_FILES", "/nonexistent.json")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(err.contains("no GPU to check: no GPU adapter") && !err.contains("panicked"), "{err}");
+}
