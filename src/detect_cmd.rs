@@ -20,7 +20,7 @@ use fusion::localizer::{GeometricBaseline, Localizer};
 use geometry::{Class, Det2d};
 use indicatif::{ProgressBar, ProgressStyle};
 use kitti::{KittiRoot, Object, ScoreColumn};
-use models::faster_rcnn::{FasterRcnn, FasterRcnnConfig, ImageU8};
+use models::faster_rcnn::{FasterRcnn, ImageU8};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -145,11 +145,7 @@ fn net_weights(
         (WeightSource::Files, None) => bail!("{flag} is required"),
         (WeightSource::Random(..), Some(p)) => bail!("--random-weights replaces {flag} ({} given)", p.display()),
         (WeightSource::Random(seed, _), None) => {
-            let contract = match keys {
-                Some(k) => model.contract_from_file(k).map_err(|e| anyhow::anyhow!("{e}"))?,
-                None => model.contract(),
-            };
-            Ok((weights_convert::random_weights(&contract, seed), format!("random weights (seed {seed}) of {}", model.cli_name())))
+            Ok((crate::device::random_weights(model, keys, seed)?, format!("random weights (seed {seed}) of {}", model.cli_name())))
         }
     }
 }
@@ -164,10 +160,7 @@ impl Networks {
         // one GPU context for the networks and the point kernels
         let gpu = crate::device::gpu_context(choice, "the networks and point kernels")?;
         let device = crate::device::burn_device_on(gpu.as_ref(), choice)?;
-        let pp_config = match &a.lidar_model_config {
-            Some(p) => models::PointPillarsConfig::from_json_file(p)?,
-            None => models::PointPillarsConfig::kitti_3class(),
-        };
+        let pp_config = crate::device::pointpillars_config(a.lidar_model_config.as_deref())?;
         let range = pp_config.point_cloud_range;
         let (pp_bytes, pp_what) = net_weights(
             source,
@@ -179,10 +172,7 @@ impl Networks {
         let pp = models::PointPillars::load_bytes(pp_config, pp_bytes, &device)
             .map_err(|e| crate::panics::with_quiet(e.into()))
             .with_context(|| format!("loading {pp_what}"))?;
-        let rgb_config = match &a.rgb_model_config {
-            Some(p) => FasterRcnnConfig::from_json_file(p)?,
-            None => FasterRcnnConfig::release(),
-        };
+        let rgb_config = crate::device::faster_rcnn_config(a.rgb_model_config.as_deref())?;
         let classes = crate::rgb_cmd::classes_of(&rgb_config)?;
         let (rgb_bytes, rgb_what) =
             net_weights(source, a.rgb_weights.as_deref(), "--rgb-weights", crate::rgb_cmd::contract_of(&rgb_config), a.rgb_keys.as_deref())?;

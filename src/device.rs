@@ -117,12 +117,38 @@ pub fn weights_bytes(path: &std::path::Path, model: weights_convert::Model, keys
     if !is_pth {
         return std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: cannot read weights: {e}", path.display()));
     }
-    let contract = match keys {
-        Some(k) => model.contract_from_file(k).map_err(|e| anyhow::anyhow!("{e}"))?,
-        None => model.contract(),
-    };
-    let (bytes, _) = weights_convert::convert_to_bytes(path, &contract).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (bytes, _) = weights_convert::convert_to_bytes(path, &contract(model, keys)?).map_err(|e| anyhow::anyhow!("{e}"))?;
     Ok(bytes)
+}
+
+/// `model`'s key list: the built-in one, or the file `keys` (a shape-reduced variant).
+pub fn contract(model: weights_convert::Model, keys: Option<&std::path::Path>) -> Result<weights_convert::Contract> {
+    match keys {
+        Some(k) => model.contract_from_file(k).map_err(|e| anyhow::anyhow!("{e}")),
+        None => Ok(model.contract()),
+    }
+}
+
+/// Seeded random weights in `model`'s key list (or `keys`), as the safetensors bytes a converted
+/// checkpoint gives (`weights_convert::random_weights`).
+pub fn random_weights(model: weights_convert::Model, keys: Option<&std::path::Path>, seed: u64) -> Result<Vec<u8>> {
+    Ok(weights_convert::random_weights(&contract(model, keys)?, seed))
+}
+
+/// The PointPillars config of a `--model-config` file, or mmdet3d's stock KITTI 3-class model.
+pub fn pointpillars_config(file: Option<&std::path::Path>) -> Result<models::PointPillarsConfig> {
+    Ok(match file {
+        Some(p) => models::PointPillarsConfig::from_json_file(p)?,
+        None => models::PointPillarsConfig::kitti_3class(),
+    })
+}
+
+/// The Faster R-CNN config of a `--model-config` file, or the release's R101-FPN.
+pub fn faster_rcnn_config(file: Option<&std::path::Path>) -> Result<models::faster_rcnn::FasterRcnnConfig> {
+    Ok(match file {
+        Some(p) => models::faster_rcnn::FasterRcnnConfig::from_json_file(p)?,
+        None => models::faster_rcnn::FasterRcnnConfig::release(),
+    })
 }
 
 /// The Frustum PointNet localizer from `path` (safetensors, or the release's `.pth` converted in

@@ -11,7 +11,7 @@
 
 use anyhow::{bail, Context, Result};
 use burn::tensor::Device;
-use models::faster_rcnn::{FasterRcnn, FasterRcnnConfig, ImageU8};
+use models::faster_rcnn::{FasterRcnn, ImageU8};
 use serde_json::json;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -129,16 +129,8 @@ fn timed<T>(runs: usize, mut f: impl FnMut(usize) -> Result<T>) -> Result<(f64, 
 }
 
 fn pointpillars(a: &Args, root: &kitti::KittiRoot, gpu: &Device) -> Result<Report> {
-    let cfg = match &a.lidar_model_config {
-        Some(p) => models::PointPillarsConfig::from_json_file(p)?,
-        None => models::PointPillarsConfig::kitti_3class(),
-    };
-    let model = weights_convert::Model::PointPillarsKitti3Class;
-    let contract = match &a.lidar_keys {
-        Some(k) => model.contract_from_file(k).map_err(|e| anyhow::anyhow!("{e}"))?,
-        None => model.contract(),
-    };
-    let bytes = weights_convert::random_weights(&contract, a.seed);
+    let cfg = crate::device::pointpillars_config(a.lidar_model_config.as_deref())?;
+    let bytes = crate::device::random_weights(weights_convert::Model::PointPillarsKitti3Class, a.lidar_keys.as_deref(), a.seed)?;
     let (calib, size) = (root.calib(&a.frame)?, root.left_size(&a.frame)?);
     let points = kitti::range_filter(&kitti::fov_filter(&root.points(&a.frame)?, &calib, size), &cfg.point_cloud_range);
     let load = |d: &Device| models::PointPillars::load_bytes(cfg.clone(), bytes.clone(), d).map_err(|e| crate::panics::with_quiet(e.into()));
@@ -168,16 +160,8 @@ fn pointpillars(a: &Args, root: &kitti::KittiRoot, gpu: &Device) -> Result<Repor
 }
 
 fn faster_rcnn(a: &Args, root: &kitti::KittiRoot, gpu: &Device) -> Result<Report> {
-    let cfg = match &a.rgb_model_config {
-        Some(p) => FasterRcnnConfig::from_json_file(p)?,
-        None => FasterRcnnConfig::release(),
-    };
-    let model = crate::rgb_cmd::contract_of(&cfg);
-    let contract = match &a.rgb_keys {
-        Some(k) => model.contract_from_file(k).map_err(|e| anyhow::anyhow!("{e}"))?,
-        None => model.contract(),
-    };
-    let bytes = weights_convert::random_weights(&contract, a.seed);
+    let cfg = crate::device::faster_rcnn_config(a.rgb_model_config.as_deref())?;
+    let bytes = crate::device::random_weights(crate::rgb_cmd::contract_of(&cfg), a.rgb_keys.as_deref(), a.seed)?;
     let image = |folder: &str| -> Result<ImageU8> {
         let p = root.path(folder, &a.frame, "png");
         let img = kitti::read_image(&p)?;

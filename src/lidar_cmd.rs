@@ -53,10 +53,7 @@ pub fn run(args: Args) -> Result<()> {
     inputs.extend(args.split.as_deref());
     kitti::guard_output_dir(&args.out, Some(&args.data), &inputs).context("--out")?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let config = match &args.model_config {
-        Some(p) => models::PointPillarsConfig::from_json_file(p)?,
-        None => models::PointPillarsConfig::kitti_3class(),
-    };
+    let config = crate::device::pointpillars_config(args.model_config.as_deref())?;
     config.validate().with_context(|| format!("model config {}", args.model_config.as_deref().unwrap_or("(stock)".as_ref()).display()))?;
     // The model's own range, as mmdet3d's test pipeline crops (PointsRangeFilter).
     let range = config.point_cloud_range;

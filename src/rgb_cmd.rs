@@ -110,10 +110,7 @@ pub fn run(args: Args) -> Result<()> {
     inputs.extend(args.keys.as_deref());
     inputs.extend(args.split.as_deref());
     kitti::guard_output_dir(&args.out, Some(&args.data), &inputs).context("--out")?;
-    let config = match &args.model_config {
-        Some(p) => FasterRcnnConfig::from_json_file(p)?,
-        None => FasterRcnnConfig::release(),
-    };
+    let config = crate::device::faster_rcnn_config(args.model_config.as_deref())?;
     let classes = classes_of(&config)?;
     let views: Vec<(&str, geometry::View)> = match args.view {
         ViewChoice::Left => vec![("image_2", geometry::View::Left)],

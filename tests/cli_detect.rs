@@ -4,6 +4,8 @@
 //! the other; shards that merge into the whole; a killed run resumed to the same files; bad
 //! frames reported with the others going on.
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -277,8 +279,7 @@ fn bench_with_random_weights_needs_no_checkpoint() {
 /// boxes at the 100-box cut may trade places with a near-tie and are left out).
 #[test]
 fn detect_on_the_gpu_gives_the_cpu_branches() {
-    if !testdata::in_ci() && gpu::GpuContext::new().is_err() {
-        eprintln!("SKIPPED: no GPU adapter here (and not CI)");
+    if !common::gpu_expected() {
         return;
     }
     let d = tempfile::tempdir().unwrap();

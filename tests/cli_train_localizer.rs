@@ -100,8 +100,7 @@ fn trains_writes_its_files_and_reports_the_bad_frame() {
 #[test]
 #[ignore]
 fn trains_on_the_gpu() {
-    if !testdata::in_ci() && gpu::GpuContext::new().is_err() {
-        eprintln!("SKIPPED: no GPU adapter here (and not CI)");
+    if !common::gpu_expected() {
         return;
     }
     let d = tempfile::tempdir().unwrap();

@@ -19,11 +19,6 @@ fn fuse(dir: &Path, out: &str, device: &str, env: &[(&str, &str)]) -> std::proce
     c.output().unwrap()
 }
 
-/// Whether this machine must have a GPU adapter (software ones count): in CI, lavapipe.
-fn gpu_expected() -> bool {
-    testdata::in_ci() || gpu::GpuContext::new().is_ok()
-}
-
 #[test]
 fn gpu_and_cpu_kernels_give_identical_fused_results() {
     let d = tempfile::tempdir().unwrap();
@@ -33,8 +28,7 @@ fn gpu_and_cpu_kernels_give_identical_fused_results() {
     let fused = std::fs::read_to_string(d.path().join("out_cpu/000107.txt")).unwrap();
     // 5 LiDAR cars kept and the 2 removed ones recovered.
     assert_eq!(fused.lines().count(), 7, "{fused}");
-    if !gpu_expected() {
-        eprintln!("SKIPPED the GPU half: no usable GPU here (and not CI)");
+    if !common::gpu_expected() {
         return;
     }
     // `--device gpu` takes any adapter (lavapipe in CI): on the GPU, and no call answered by the

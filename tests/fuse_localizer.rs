@@ -59,8 +59,7 @@ fn fuse_runs_the_frustum_pointnet_and_is_deterministic() {
 #[test]
 #[ignore]
 fn the_localizer_on_the_gpu_gives_the_cpu_boxes() {
-    if !testdata::in_ci() && gpu::GpuContext::new().is_err() {
-        eprintln!("SKIPPED: no GPU adapter here (and not CI)");
+    if !common::gpu_expected() {
         return;
     }
     let d = tempfile::tempdir().unwrap();

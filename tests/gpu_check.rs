@@ -2,12 +2,13 @@
 //! full-size networks), here with the tiny networks on whatever adapter there is (lavapipe in
 //! CI), so that the script, `hlcf gpu-check` and `hlcf bench --device gpu` cannot rot.
 
+mod common;
+
 use std::process::Command;
 
 #[test]
 fn the_gpu_check_passes_with_the_tiny_networks() {
-    if !testdata::in_ci() && gpu::GpuContext::new().is_err() {
-        eprintln!("SKIPPED: no GPU adapter here (and not CI)");
+    if !common::gpu_expected() {
         return;
     }
     let d = tempfile::tempdir().unwrap();

@@ -24,3 +24,13 @@ pub fn stereo_inputs(dir: &Path) {
 }
 
 
+
+/// Whether the GPU half of a test runs: in CI always (lavapipe must be there), elsewhere when a
+/// GPU adapter, software ones included, opens; otherwise it prints a skip.
+pub fn gpu_expected() -> bool {
+    if testdata::in_ci() || gpu::GpuContext::new().is_ok() {
+        return true;
+    }
+    eprintln!("SKIPPED the GPU half: no GPU adapter here (and not CI)");
+    false
+}

@@ -30,6 +30,13 @@ const MAX_WORKGROUPS: u32 = 4096;
 /// The native backends hlcf runs on (no GL: its compute support is too thin).
 const BACKENDS: wgpu::Backends = wgpu::Backends::VULKAN.union(wgpu::Backends::METAL).union(wgpu::Backends::DX12);
 
+/// A wgpu instance of the native backends, without a window.
+fn native_instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = BACKENDS;
+    wgpu::Instance::new(desc)
+}
+
 #[derive(Debug)]
 pub struct GpuError(pub String);
 
@@ -78,9 +85,7 @@ impl GpuContext {
     /// point kernels alone; the tests open such a device to check that Burn's failure on it is
     /// an error, not a panic.
     pub fn open(policy: AdapterPolicy, features: Option<wgpu::Features>) -> Result<Arc<GpuContext>, GpuError> {
-        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
-        desc.backends = BACKENDS;
-        let instance = wgpu::Instance::new(desc);
+        let instance = native_instance();
         let mut adapters = pollster::block_on(instance.enumerate_adapters(BACKENDS));
         let infos: Vec<AdapterSummary> = adapters.iter().map(|a| AdapterSummary::of(&a.get_info())).collect();
         let adapter = match choose_adapter(policy, &infos) {
@@ -111,10 +116,7 @@ impl GpuContext {
     /// What [`GpuContext::open`] chooses among: every adapter of the native backends, in the
     /// drivers' order (empty without a Vulkan / Metal / DX12 driver).
     pub fn adapters() -> Vec<AdapterSummary> {
-        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
-        desc.backends = BACKENDS;
-        let instance = wgpu::Instance::new(desc);
-        pollster::block_on(instance.enumerate_adapters(BACKENDS)).iter().map(|a| AdapterSummary::of(&a.get_info())).collect()
+        pollster::block_on(native_instance().enumerate_adapters(BACKENDS)).iter().map(|a| AdapterSummary::of(&a.get_info())).collect()
     }
 
     /// Whether the device is a software rasteriser (lavapipe / llvmpipe, SwiftShader, WARP).
