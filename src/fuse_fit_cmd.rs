@@ -7,13 +7,12 @@
 //! where `velodyne/` exists for every frame, the points inside the box) and its target (true
 //! positive at the KITTI overlap, 3D / BEV / 2D box). Writes the model file atomically.
 
-use crate::fuse_cmd::{size_from_focal, Rgb};
 use anyhow::{bail, Context, Result};
 use fusion::config::FusionConfig;
-use fusion::pipeline::{lidar_evidence, FrameInput};
-use fusion::point_ops::CpuPointOps;
-use fusion::score_model::{target, FitOptions, GtObject, Sample, ScoreModel};
+use fusion::score_model::{FitOptions, ScoreModel};
 use kitti::KittiRoot;
+use pipeline::fuse::FuseInputs;
+use pipeline::inputs::Rgb;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -59,16 +58,14 @@ pub fn run(args: Args) -> Result<()> {
         bail!("fuse-fit: the score model scores matched evidence: modules.matching must be true");
     }
     let root = KittiRoot::new(&args.inputs.data)?;
-    if !args.inputs.lidar.is_dir() {
-        bail!("{}: --lidar must be a folder of <id>.txt result files", args.inputs.lidar.display());
-    }
+    pipeline::fuse::check_lidar_dir(&args.inputs.lidar)?;
     let left = Rgb::open(&args.inputs.rgb_left)?;
     let right = args.inputs.rgb_right.as_deref().map(Rgb::open).transpose()?;
     let ids = kitti::read_split(&args.split)?;
     if ids.is_empty() {
         bail!("{}: no frames in the split", args.split.display());
     }
-    let notes = crate::fuse_cmd::fill_min_max(&mut cfg, &ids, &args.inputs.lidar, &left, right.as_ref())?;
+    let notes = pipeline::inputs::fill_min_max(&mut cfg, &ids, &args.inputs.lidar, &left, right.as_ref())?;
     for n in &notes {
         eprintln!("notice: {n}");
     }
@@ -78,50 +75,12 @@ pub fn run(args: Args) -> Result<()> {
     }
 
     let t0 = Instant::now();
-    let mut samples: Vec<Sample> = Vec::new();
-    let mut left_out = 0usize;
+    let files = FuseInputs { lidar: &args.inputs.lidar, left: &left, right: right.as_ref() };
+    let (mut samples, mut left_out) = (Vec::new(), 0usize);
     for id in &ids {
-        let calib = root.calib(id)?;
-        let left_size = if root.path("image_2", id, "png").exists() {
-            root.left_size(id)?
-        } else {
-            size_from_focal(&calib).ok_or_else(|| {
-                anyhow::anyhow!("{}: no image_2 and P2's focal length is not one of KITTI's: cannot tell the image size", root.path("calib", id, "txt").display())
-            })?
-        };
-        let right_size = root.right_size(id)?;
-        let labels = root
-            .labels(id)?
-            .with_context(|| format!("{}: no label file: fuse-fit needs a labelled split", root.path("label_2", id, "txt").display()))?;
-        let gt: Vec<GtObject> = labels.iter().filter_map(|o| GtObject::from_kind(&o.kind, o.box3d(&calib), o.bbox)).collect();
-        let crate::fuse_cmd::LidarFrame { objects, lidar, det_obj, .. } = crate::fuse_cmd::read_lidar(&args.inputs.lidar, id, &calib)?;
-        let l = left.frame(id)?.unwrap_or_default();
-        let r = match &right {
-            Some(r) => Some(r.frame(id)?.unwrap_or_default()),
-            None => None,
-        };
-        let pts = if points {
-            Some(crate::fuse_cmd::fusion_points(&root.points(id)?, &calib, left_size))
-        } else {
-            None
-        };
-        let input = FrameInput {
-            calib: &calib,
-            left_size,
-            right_size,
-            lidar: &lidar,
-            left: &l,
-            right: r.as_deref(),
-            points: pts.as_deref(),
-        };
-        let ops = CpuPointOps;
-        for (i, e) in lidar_evidence(&input, &cfg, points.then_some(&ops as &dyn fusion::point_ops::PointOps)) {
-            // The 2D box the evaluation sees: the result line's own (`hlcf fuse --bbox input`).
-            match target(&lidar[i], &objects[det_obj[i]].bbox, &gt) {
-                Some(t) => samples.push(Sample { evidence: e, target: t }),
-                None => left_out += 1,
-            }
-        }
+        let (s, out) = pipeline::fit::frame_samples(&root, id, &files, &cfg, points)?;
+        samples.extend(s);
+        left_out += out;
     }
     let t_rows = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();

@@ -3,15 +3,14 @@
 use clap::{Parser, Subcommand};
 
 mod demo_cmd;
+mod bench_cmd;
 mod detect_cmd;
-mod device;
 mod eval_cmd;
 mod fuse_cmd;
 mod fuse_fit_cmd;
 mod gpu_check_cmd;
 mod info_cmd;
 mod lidar_cmd;
-mod panics;
 mod rgb_cmd;
 mod train_cmd;
 mod viz;
@@ -38,7 +37,7 @@ enum Command {
     /// Raw sensors to fused boxes: PointPillars, Faster R-CNN on both images, the fusion.
     Detect(detect_cmd::Args),
     /// The paper's speed table: the whole pipeline on real frames, per stage and frames/s.
-    Bench(detect_cmd::BenchArgs),
+    Bench(bench_cmd::BenchArgs),
     /// KITTI evaluation, identical to the official devkit (R11 and R40).
     Eval(eval_cmd::Args),
     /// Fuse any LiDAR detector's 3D boxes with any RGB detector's 2D boxes.
@@ -58,7 +57,7 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-    device::software_vulkan_defaults();
+    pipeline::device::software_vulkan_defaults();
     // A fixed mmap threshold: glibc otherwise raises it (up to 32 MiB) each time a large block
     // is freed, so that over the first frames ever more of the networks' buffers move from
     // mmap into the heap, and a long run's memory steps up for a while before it is flat.
@@ -67,7 +66,7 @@ fn main() {
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
     }
-    panics::install();
+    pipeline::panics::install();
     let cli = Cli::parse();
     let res = match cli.command {
         Command::Demo(a) => demo_cmd::run(a),
@@ -76,7 +75,7 @@ fn main() {
         Command::Lidar(a) => lidar_cmd::run(a),
         Command::Rgb(a) => rgb_cmd::run(a),
         Command::Detect(a) => detect_cmd::run(a),
-        Command::Bench(a) => detect_cmd::bench(a),
+        Command::Bench(a) => bench_cmd::bench(a),
         Command::Eval(a) => eval_cmd::run(a),
         Command::Fuse(a) => fuse_cmd::run(a),
         Command::FuseFit(a) => fuse_fit_cmd::run(a),

@@ -9,11 +9,12 @@
 //! and the other frames go on; the exit status is non-zero at the end if anything failed.
 
 use anyhow::{Context, Result};
-use geometry::{Box2d, Class};
-use indicatif::{ProgressBar, ProgressStyle};
 use kitti::KittiRoot;
-use models::faster_rcnn::{FasterRcnn, FasterRcnnConfig, ImageU8};
-use std::path::{Path, PathBuf};
+use models::faster_rcnn::FasterRcnn;
+use pipeline::batch::Batch;
+use pipeline::branches::{read_rgb, rgb_objects};
+use pipeline::weights::{classes_of, contract_of};
+use std::path::PathBuf;
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ViewChoice {
@@ -52,132 +53,81 @@ pub struct Args {
     /// `auto` (a hardware GPU through wgpu when a working one is found, else the CPU with a
     /// notice; a software Vulkan such as lavapipe is skipped), `gpu` (any adapter, software
     /// ones included) or `cpu`.
-    #[arg(long, value_enum, default_value_t = crate::device::DeviceChoice::Auto)]
-    device: crate::device::DeviceChoice,
-}
-
-/// A detection as a KITTI result line with the 3D fields set to the devkit's "none" values.
-pub(crate) fn object(d: &models::faster_rcnn::Detection, class: Class) -> kitti::Object {
-    let b = d.bbox;
-    kitti::Object {
-        kind: class.name().to_string(),
-        truncated: -1.0,
-        occluded: -1,
-        alpha: -10.0,
-        bbox: Box2d::new(b[0] as f64, b[1] as f64, b[2] as f64, b[3] as f64),
-        hwl: [-1.0, -1.0, -1.0],
-        loc: [-1000.0, -1000.0, -1000.0],
-        ry: -10.0,
-        score: Some(d.score as f64),
-    }
-}
-
-pub(crate) fn read_rgb(path: &Path) -> Result<ImageU8> {
-    if !path.is_file() {
-        anyhow::bail!("{}: no such image", path.display());
-    }
-    let img = kitti::read_image(path)?;
-    Ok(ImageU8 { width: img.width() as usize, height: img.height() as usize, channels: 3, data: img.into_raw() })
-}
-
-/// Our class of each of the model's labels.
-pub(crate) fn classes_of(config: &FasterRcnnConfig) -> Result<Vec<Class>> {
-    config
-        .classes
-        .iter()
-        .map(|n| Class::from_name(n).ok_or_else(|| anyhow::anyhow!("model config: class {n:?} is not Car, Pedestrian or Cyclist")))
-        .collect()
-}
-
-/// The key list a .pth is checked against: the release's 4-anchor model, or mmdet's stock
-/// 3-anchor one when the model config has three anchors per location.
-pub(crate) fn contract_of(config: &FasterRcnnConfig) -> weights_convert::Model {
-    if config.num_anchors() == 3 {
-        weights_convert::Model::FasterRcnnR101FpnKitti3ClassStock
-    } else {
-        weights_convert::Model::FasterRcnnR101FpnKitti3Class
-    }
+    #[arg(long, value_enum, default_value_t = pipeline::DeviceChoice::Auto)]
+    device: pipeline::DeviceChoice,
 }
 
 pub fn run(args: Args) -> Result<()> {
     let root = KittiRoot::new(&args.data)?;
-    let ids = match &args.split {
-        Some(s) => kitti::read_split(s)?,
-        None => root.frame_ids()?,
-    };
+    let ids = pipeline::batch::split_ids(&root, args.split.as_deref())?;
     let mut inputs = vec![args.weights.as_path()];
     inputs.extend(args.model_config.as_deref());
     inputs.extend(args.keys.as_deref());
     inputs.extend(args.split.as_deref());
     kitti::guard_output_dir(&args.out, Some(&args.data), &inputs).context("--out")?;
-    let config = crate::device::faster_rcnn_config(args.model_config.as_deref())?;
+    let config = pipeline::weights::faster_rcnn_config(args.model_config.as_deref())?;
     let classes = classes_of(&config)?;
-    let views: Vec<(&str, geometry::View)> = match args.view {
-        ViewChoice::Left => vec![("image_2", geometry::View::Left)],
-        ViewChoice::Right => vec![("image_3", geometry::View::Right)],
-        ViewChoice::Both => vec![("image_2", geometry::View::Left), ("image_3", geometry::View::Right)],
+    let folders: &[&str] = match args.view {
+        ViewChoice::Left => &["image_2"],
+        ViewChoice::Right => &["image_3"],
+        ViewChoice::Both => &["image_2", "image_3"],
     };
-    let weights = crate::device::weights_bytes(&args.weights, contract_of(&config), args.keys.as_deref())?;
-    let device = crate::device::burn_device(args.device)?;
+    let weights = pipeline::weights::weights_bytes(&args.weights, contract_of(&config), args.keys.as_deref())?;
+    let device = pipeline::device::burn_device(args.device)?;
     let what = args.weights.display().to_string();
     let load = |device: &burn::tensor::Device| {
         FasterRcnn::load_bytes(config.clone(), weights.clone(), &what, device)
-            .map_err(|e| crate::panics::with_quiet(e.into()))
+            .map_err(|e| pipeline::panics::with_quiet(e.into()))
             .with_context(|| format!("loading {what}"))
     };
-    let mut model = crate::device::load_network(&device, args.device, "Faster R-CNN", &load)?;
+    let mut model = pipeline::device::load_network(&device, args.device, "Faster R-CNN", &load)?;
     // the output folders once the model is loaded: a bad checkpoint leaves nothing behind
-    for (folder, _) in &views {
+    for folder in folders {
         let d = args.out.join(folder);
         std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
     }
-    let say_device = |m: &FasterRcnn| {
-        eprintln!("Faster R-CNN: {}", if crate::device::is_gpu(m.device()) { "Burn on the GPU (wgpu)" } else { "Burn on the CPU (flex)" })
-    };
-    say_device(&model);
+    eprintln!("Faster R-CNN: {}", device_name(&model));
 
-    let pb = ProgressBar::new((ids.len() * views.len()) as u64);
-    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} images {elapsed} {per_sec} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
-    let (mut failed, mut boxes) = (0usize, 0usize);
+    let mut batch = Batch::new(ids.len() * folders.len(), "{bar:40} {pos}/{len} images {elapsed} {per_sec} {msg}");
+    let mut boxes = 0usize;
     for id in &ids {
-        for (folder, _) in &views {
+        for folder in folders {
             let out = args.out.join(folder).join(format!("{id}.txt"));
-            let res = (|| -> Result<usize> {
-                let img = read_rgb(&root.path(folder, id, "png"))?;
-                let dets = match model.detect(&img) {
-                    Ok(d) => d,
-                    Err(e) if crate::device::falls_back(model.device(), args.device) => {
-                        let e = crate::panics::with_quiet(e.into());
-                        pb.suspend(|| eprintln!("notice: {}; Faster R-CNN continues on the CPU", crate::panics::one_line(&e)));
-                        model = load(&burn::tensor::Device::flex())?;
-                        pb.suspend(|| say_device(&model));
-                        model.detect(&img)?
-                    }
-                    Err(e) => return Err(crate::panics::with_quiet(e.into())),
-                };
-                let objects: Vec<kitti::Object> = dets
-                    .iter()
-                    .filter_map(|d| classes.get(d.label).map(|&c| object(d, c)))
-                    .collect();
-                kitti::write_objects_atomic(&out, &objects)?;
-                Ok(objects.len())
-            })();
-            match res {
-                Ok(n) => boxes += n,
-                Err(e) => {
-                    failed += 1;
-                    pb.suspend(|| eprintln!("error: frame {id} {folder}: {e:#}"));
-                    let _ = std::fs::remove_file(&out);
-                }
-            }
-            pb.inc(1);
+            boxes += batch
+                .unit(&format!("{id} {folder}"), Some(&out), |b| {
+                    let img = read_rgb(&root.path(folder, id, "png"))?;
+                    let dets = match model.detect(&img) {
+                        Ok(d) => d,
+                        Err(e) if pipeline::device::falls_back(model.device(), args.device) => {
+                            let e = pipeline::panics::with_quiet(e.into());
+                            b.say(&format!("notice: {}; Faster R-CNN continues on the CPU", pipeline::panics::one_line(&e)));
+                            model = load(&burn::tensor::Device::flex())?;
+                            b.say(&format!("Faster R-CNN: {}", device_name(&model)));
+                            model.detect(&img)?
+                        }
+                        Err(e) => return Err(pipeline::panics::with_quiet(e.into())),
+                    };
+                    let objects = rgb_objects(&dets, &classes);
+                    kitti::write_objects_atomic(&out, &objects)?;
+                    Ok(objects.len())
+                })
+                .unwrap_or(0);
         }
     }
-    pb.finish_and_clear();
-    let total = ids.len() * views.len();
+    let failed = batch.finish().len();
+    let total = ids.len() * folders.len();
     println!("{} of {total} images into {}: {boxes} boxes", total - failed, args.out.display());
     if failed > 0 {
         anyhow::bail!("{failed} images failed (see above)");
     }
     Ok(())
+}
+
+/// Where the model runs, for the terminal.
+fn device_name(m: &FasterRcnn) -> &'static str {
+    if pipeline::device::is_gpu(m.device()) {
+        "Burn on the GPU (wgpu)"
+    } else {
+        "Burn on the CPU (flex)"
+    }
 }

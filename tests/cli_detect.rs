@@ -128,6 +128,62 @@ fn detect_gives_the_files_of_lidar_rgb_and_fuse() {
     assert_eq!(results(&cut), fused, "the resumed run's results differ from the uninterrupted run's");
 }
 
+/// Monocular data (a root without image_3/, as many users download KITTI): `detect` runs the left
+/// view alone with one notice and exit status 0, and gives the files of `lidar` + `rgb --view
+/// left` + `fuse` without a right input; `--views both` there fails each frame's right view.
+#[test]
+fn a_root_without_image_3_runs_the_left_view_alone() {
+    let d = tempfile::tempdir().unwrap();
+    let (full, _, _) = frames(d.path());
+    let mono = d.path().join("mono/training");
+    std::fs::create_dir_all(&mono).unwrap();
+    let id = "000107";
+    for (folder, ext) in [("calib", "txt"), ("velodyne", "bin"), ("image_2", "png"), ("label_2", "txt")] {
+        std::fs::create_dir_all(mono.join(folder)).unwrap();
+        std::fs::copy(full.join(format!("training/{folder}/{id}.{ext}")), mono.join(format!("{folder}/{id}.{ext}"))).unwrap();
+    }
+    let split = d.path().join("split.txt");
+    std::fs::write(&split, format!("{id}\n")).unwrap();
+    let (r, s) = (mono.to_str().unwrap(), split.to_str().unwrap());
+
+    let out = d.path().join("detect");
+    let o = run(hlcf(&[]).args(detect_args(r, s, out.to_str().unwrap())).arg("--keep-branches"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert_eq!(err.matches("notice: no image_3").count(), 1, "{err}");
+    assert!(!err.contains("error:"), "{err}");
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!((summary["views"].as_str(), summary["detected"].as_u64()), (Some("left"), Some(1)), "{summary}");
+    assert!(summary["timings"]["rgb_left_view"]["n"].as_u64() == Some(1), "{summary}");
+    assert!(!out.join("branches/image_3").join(format!("{id}.txt")).exists());
+
+    let seq = d.path().join("seq");
+    let o = run(hlcf(&["lidar", "--data", r, "--split", s, "--device", "cpu", "--score-thresholds", "0,0,0"])
+        .args(["--weights", &format!("{PP}/tiny.pth"), "--model-config", &format!("{PP}/tiny_config.json"), "--keys", &format!("{PP}/tiny_keys.tsv"), "--out"])
+        .arg(seq.join("lidar")));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(hlcf(&["rgb", "--data", r, "--split", s, "--device", "cpu", "--view", "left"])
+        .args(["--weights", &format!("{FR}/tiny.pth"), "--model-config", &format!("{FR}/tiny_config.json"), "--keys", &format!("{FR}/tiny_keys.tsv"), "--out"])
+        .arg(seq.join("rgb")));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(hlcf(&["fuse", "--data", r, "--split", s, "--device", "cpu", "--lidar"])
+        .arg(seq.join("lidar"))
+        .arg("--rgb-left")
+        .arg(seq.join("rgb/image_2"))
+        .arg("--out")
+        .arg(seq.join("fused")));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(results(&out), results(&seq.join("fused")), "detect on monocular data and lidar + rgb + fuse differ");
+    assert_eq!(results(&out.join("branches/image_2")), results(&seq.join("rgb/image_2")));
+
+    // asked for both views, the missing right image is each frame's reported failure
+    let both = d.path().join("both");
+    let o = run(hlcf(&[]).args(detect_args(r, s, both.to_str().unwrap())).args(["--views", "both"]));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("image_3") && err.contains("no such image"), "{err}");
+    assert_eq!(results(&both).len(), 1, "the frame is fused without its right view");
+}
+
 fn results_if_any(dir: &Path) -> usize {
     if dir.is_dir() { results(dir).len() } else { 0 }
 }

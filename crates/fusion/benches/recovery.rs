@@ -13,7 +13,7 @@
 mod recovery_common;
 
 use fusion::localizer::{Frustum, GeometricBaseline, Localizer, ANCHOR_SIZES};
-use fusion::point_ops::{CpuPointOps, PointOps};
+use point_ops::crop::{CpuPointOps, PointOps};
 use fusion::recovery::{recover, RecoveryConfig, RecoveryInput};
 use geometry::{Box2d, Box3d, Calib, Det2d, View};
 use nalgebra::Vector3;

@@ -7,22 +7,18 @@
 //!   [`pipeline::fuse_frame`], and [`pipeline::match_and_fuse`] without recovery.
 //! - [`score_model`]: a fitted score fusion (logistic, monotone in the LiDAR score) that can
 //!   replace Semantic Fusion's rule-based score.
-//! - [`sampling`]: PointNet++'s farthest point sampling, ball query and three-NN (mmcv's
-//!   semantics) behind [`sampling::SamplingOps`], for the Frustum PointNet localizer.
 //! - [`assign`]: rectangular linear sum assignment (Jonker-Volgenant / SciPy's algorithm).
 //!
 //! Every threshold lives in [`config::FusionConfig`]. Fusion knows nothing of Burn: points go
-//! through the [`point_ops::PointOps`] trait and boxes are regressed by a [`localizer::Localizer`],
-//! implemented on the CPU here; the gpu crate runs the point kernels on wgpu and the models crate
-//! will provide the Frustum PointNet localizer.
+//! through the [`point_ops::PointOps`] trait (the CPU twin in the point_ops crate, the WGSL one in
+//! the gpu crate) and boxes are regressed by a [`localizer::Localizer`]: the geometric baseline
+//! here, or the models crate's Frustum PointNet.
 
 pub mod assign;
 pub mod config;
 pub mod localizer;
 pub mod matching;
 pub mod pipeline;
-pub mod point_ops;
 pub mod recovery;
-pub mod sampling;
 pub mod score_model;
 pub mod semantic;

@@ -5,7 +5,7 @@
 use crate::config::{FusionConfig, Unmatched};
 use crate::localizer::Localizer;
 use crate::matching::{match_boxes, LidarStatus, ViewInput};
-use crate::point_ops::PointOps;
+use point_ops::PointOps;
 use crate::recovery::{recover, RecoveryInput};
 use crate::score_model::{BoxEvidence, ScoreModel, ViewEvidence};
 use crate::semantic::{self, Labelled};

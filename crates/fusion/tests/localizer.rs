@@ -1,7 +1,7 @@
 //! The geometric "RGB baseline" localizer on hand-built stereo scenes.
 
 use fusion::localizer::{bev_ray_intersection, Frustum, GeometricBaseline, ANCHOR_SIZES};
-use fusion::point_ops::{CpuPointOps, PointOps};
+use point_ops::crop::{CpuPointOps, PointOps};
 use fusion::recovery::frustum::{from_frustum_frame, frustum_points, frustum_yaw};
 use geometry::{wrap_angle, Box2d, Box3d, Calib, Class, ImageSize, View};
 use nalgebra::{Matrix3, Matrix3x4};

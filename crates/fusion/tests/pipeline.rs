@@ -4,7 +4,7 @@
 use fusion::config::{FusionConfig, ScoreMap, Unmatched};
 use fusion::localizer::GeometricBaseline;
 use fusion::pipeline::{fuse_frame, match_and_fuse, FrameInput, Origin, RecoveryRun};
-use fusion::point_ops::CpuPointOps;
+use point_ops::crop::CpuPointOps;
 use geometry::{Box2d, Box3d, Calib, Class, Det2d, Det3d, ImageSize, View};
 use nalgebra::{Matrix3, Matrix3x4};
 

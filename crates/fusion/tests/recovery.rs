@@ -4,7 +4,7 @@
 mod recovery_common;
 
 use fusion::localizer::{Frustum, GeometricBaseline, Localizer};
-use fusion::point_ops::CpuPointOps;
+use point_ops::crop::CpuPointOps;
 use fusion::recovery::frustum::*;
 use fusion::recovery::pairing::*;
 use fusion::recovery::score::*;
@@ -333,7 +333,7 @@ fn frustum_points_are_the_rotated_points_with_the_mask_channel() {
     let fd = frame_000107();
     for o in &fd.objects {
         let r = o.right.unwrap();
-        let idx = fusion::point_ops::PointOps::frustum_crop(
+        let idx = point_ops::crop::PointOps::frustum_crop(
             &CpuPointOps,
             &fd.points,
             &fd.calib,

@@ -255,7 +255,7 @@ fn relabel_false_keeps_the_lidar_label_and_takes_no_confirmation_from_another_cl
 fn points_inside_the_boxes_reach_the_evidence_and_a_points_model() {
     use fusion::localizer::GeometricBaseline;
     use fusion::pipeline::{fuse_frame_scored, lidar_evidence};
-    use fusion::point_ops::CpuPointOps;
+    use point_ops::crop::CpuPointOps;
     let c = calib();
     let lidar = vec![car(20.0, 0.0, 0.9), car(30.0, 6.0, 0.7)];
     // 25 points inside the first box, 3 outside both.

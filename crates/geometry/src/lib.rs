@@ -1,4 +1,4 @@
-//! One box convention for the whole project (see DESIGN.md, "Conventions").
+//! One box convention for the whole project (the README's "Conventions"; docs/ARCHITECTURE.md).
 //!
 //! - LiDAR frame: x forward, y left, z up.
 //! - [`Box3d`]: centre of the BOTTOM face, size (l, w, h), yaw around z (mmdet3d's

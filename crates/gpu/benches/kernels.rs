@@ -8,7 +8,7 @@
 #[path = "../tests/common/mod.rs"]
 mod common;
 
-use fusion::point_ops::{CpuPointOps, PointOps};
+use point_ops::crop::{CpuPointOps, PointOps};
 use geometry::{Box2d, Box3d};
 use gpu::{GpuContext, GpuPointOps};
 use std::time::Instant;

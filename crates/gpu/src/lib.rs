@@ -3,13 +3,13 @@
 //! [`GpuContext`] opens a headless device (Vulkan, Metal or DX12; Mesa's lavapipe under test).
 //! The networks' Burn wgpu backend is to be handed this same device and queue, so kernels and
 //! networks share one GPU context. [`GpuPointOps`] is the GPU twin of
-//! `fusion::point_ops::CpuPointOps`: same inputs, the same f32 arithmetic contract, identical
+//! `point_ops::crop::CpuPointOps`: same inputs, the same f32 arithmetic contract, identical
 //! results (tested on real frames). [`GpuSamplingOps`] (module `sampling`) is the GPU twin of
-//! `fusion::sampling::CpuSamplingOps`: PointNet++'s farthest point sampling, ball query and
+//! `point_ops::sampling::CpuSamplingOps`: PointNet++'s farthest point sampling, ball query and
 //! three-NN with mmcv's semantics.
 
 use bytemuck::{Pod, Zeroable};
-use fusion::point_ops::{projection_matrices_f32, BoxParamsF32, CpuPointOps, ImageBoxF32, PointOps};
+use point_ops::crop::{projection_matrices_f32, BoxParamsF32, CpuPointOps, ImageBoxF32, PointOps};
 use geometry::{Box2d, Box3d, Calib};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};

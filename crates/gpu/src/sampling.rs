@@ -1,10 +1,10 @@
-//! GPU twin of `fusion::sampling::CpuSamplingOps`: PointNet++'s farthest point sampling, ball
+//! GPU twin of `point_ops::sampling::CpuSamplingOps`: PointNet++'s farthest point sampling, ball
 //! query and three nearest neighbours as WGSL kernels (`shaders/furthest_point_sample.wgsl`,
 //! `ball_query.wgsl`, `three_nn.wgsl`) on the shared device, with mmcv's semantics and the CPU
 //! twin's f32 arithmetic: identical results (indices equal, distances bit-equal).
 
 use super::{bind_group, pipeline, FallbackGuard, GpuContext, GpuError, Reusable, MAX_WORKGROUPS, WORKGROUP};
-use fusion::sampling::{check_ball_query, check_fps, check_three_nn, fps_block_size, CpuSamplingOps, SamplingError, SamplingOps};
+use point_ops::sampling::{check_ball_query, check_fps, check_three_nn, fps_block_size, CpuSamplingOps, SamplingError, SamplingOps};
 use std::sync::{Arc, Mutex};
 use wgpu::util::DeviceExt;
 
@@ -28,7 +28,7 @@ struct Buffers {
 /// an input too large for one binding, is answered by the CPU twin with a one-line notice, and
 /// counted in [`GpuSamplingOps::fallbacks`]); `try_furthest_point_sample` / `try_ball_query` /
 /// `try_three_nn` run on the GPU or return the error, never the CPU's answer. Invalid inputs
-/// (see `fusion::sampling`) are the CPU twin's [`SamplingError`] from both, never a fallback.
+/// (see `point_ops::sampling`) are the CPU twin's [`SamplingError`] from both, never a fallback.
 pub struct GpuSamplingOps {
     ctx: Arc<GpuContext>,
     fps: wgpu::ComputePipeline,

@@ -1,8 +1,8 @@
-//! The WGSL kernels on wgpu (lavapipe in CI) agree exactly with the CPU twin in the fusion crate.
+//! The WGSL kernels on wgpu (lavapipe in CI) agree exactly with the CPU twin in the point_ops crate.
 
 mod common;
 
-use fusion::point_ops::{CpuPointOps, PointOps};
+use point_ops::crop::{CpuPointOps, PointOps};
 use geometry::{Box2d, Box3d};
 use gpu::GpuPointOps;
 use rand::{Rng, SeedableRng};

@@ -1,10 +1,10 @@
 //! The sampling kernels (farthest point sampling, ball query, three-NN) on wgpu (lavapipe in CI)
-//! agree exactly with the CPU twin in the fusion crate: indices equal, distances bit-equal.
+//! agree exactly with the CPU twin in the point_ops crate: indices equal, distances bit-equal.
 
 mod common;
 
-use fusion::point_ops::{CpuPointOps, PointOps};
-use fusion::sampling::{CpuSamplingOps, SamplingError, SamplingOps};
+use point_ops::crop::{CpuPointOps, PointOps};
+use point_ops::sampling::{CpuSamplingOps, SamplingError, SamplingOps};
 use gpu::{GpuSamplingOps, SamplingGpuError};
 use rand::{Rng, SeedableRng};
 use std::sync::OnceLock;

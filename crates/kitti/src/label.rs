@@ -98,15 +98,43 @@ pub fn parse_objects(text: &str, path: &Path, score: ScoreColumn) -> Result<Vec<
     Ok(out)
 }
 
+/// Decimals of a result file's truncation field.
+const TRUNCATED_DECIMALS: usize = 2;
+/// Decimals of a result file's geometry (alpha, 2D box, size, location, yaw).
+const GEOMETRY_DECIMALS: usize = 4;
+
+impl Object {
+    /// The object as a reader of its result file sees it: every field at the precision that
+    /// [`format_objects`] writes (the score, written in full, unchanged). Lets a pipeline hand
+    /// its detections on in memory and still give exactly what a run through files gives.
+    pub fn as_written(&self) -> Object {
+        let at = |x: f64, d: usize| format!("{x:.d$}").parse::<f64>().unwrap_or(x);
+        let g = |x: f64| at(x, GEOMETRY_DECIMALS);
+        let b = &self.bbox;
+        Object {
+            kind: self.kind.clone(),
+            truncated: at(self.truncated, TRUNCATED_DECIMALS),
+            occluded: self.occluded,
+            alpha: g(self.alpha),
+            bbox: Box2d::new(g(b.x1), g(b.y1), g(b.x2), g(b.y2)),
+            hwl: self.hwl.map(g),
+            loc: self.loc.map(g),
+            ry: g(self.ry),
+            score: self.score,
+        }
+    }
+}
+
 /// Format objects as KITTI lines: geometry with 4 decimals, the score at full precision (it
 /// ranks, and fused scores can be far from [0, 1]).
 pub fn format_objects(objects: &[Object]) -> String {
     use std::fmt::Write;
+    let (t, d) = (TRUNCATED_DECIMALS, GEOMETRY_DECIMALS);
     let mut s = String::new();
     for o in objects {
         let _ = write!(
             s,
-            "{} {:.2} {} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4}",
+            "{} {:.t$} {} {:.d$} {:.d$} {:.d$} {:.d$} {:.d$} {:.d$} {:.d$} {:.d$} {:.d$} {:.d$} {:.d$} {:.d$}",
             o.kind, o.truncated, o.occluded, o.alpha, o.bbox.x1, o.bbox.y1, o.bbox.x2, o.bbox.y2, o.hwl[0], o.hwl[1],
             o.hwl[2], o.loc[0], o.loc[1], o.loc[2], o.ry
         );
@@ -139,5 +167,46 @@ pub fn object_from_det3d(det: &Det3d, calib: &Calib, size: ImageSize) -> Object 
         loc: [loc.x, loc.y, loc.z],
         ry,
         score: Some(det.score),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `as_written` is exactly a round trip through the file's text, for ordinary values, values
+    /// on a rounding edge, negative zero and huge ones (the reader refuses non-finite values).
+    #[test]
+    fn as_written_equals_a_round_trip_through_the_text() {
+        let vals = [0.0, -0.0, 1.0 / 3.0, -2.675, 0.00005, 0.000049999, 12345.678951, 1e300, 0.125, 1.00005, -7.25e-5];
+        let mut objects = Vec::new();
+        for (k, &v) in vals.iter().enumerate() {
+            let w = vals[(k + 3) % vals.len()];
+            objects.push(Object {
+                kind: "Car".into(),
+                truncated: w,
+                occluded: k as i32 - 1,
+                alpha: v,
+                bbox: Box2d::new(v, w, v * 3.0, w - 1.0),
+                hwl: [w, v, 0.125 * v],
+                loc: [v + 0.5, w, -v],
+                ry: w * 0.1,
+                score: Some(v * 0.7),
+            });
+        }
+        let text = format_objects(&objects);
+        let back = parse_objects(&text, Path::new("<round trip>"), ScoreColumn::Required).unwrap();
+        let bits = |o: &Object| {
+            let b = &o.bbox;
+            let mut v = vec![o.truncated, o.alpha, b.x1, b.y1, b.x2, b.y2, o.ry, o.score.unwrap()];
+            v.extend(o.hwl);
+            v.extend(o.loc);
+            v.into_iter().map(f64::to_bits).collect::<Vec<u64>>()
+        };
+        for (o, r) in objects.iter().zip(&back) {
+            let w = o.as_written();
+            assert_eq!((w.kind.as_str(), w.occluded), (r.kind.as_str(), r.occluded));
+            assert_eq!(bits(&w), bits(r), "{o:?}");
+        }
     }
 }

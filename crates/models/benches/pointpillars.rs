@@ -10,7 +10,8 @@
 //!     CARGO_TARGET_DIR=/var/cache/hlcf/target cargo bench -p hlcf-models --bench pointpillars
 
 use burn::tensor::Device;
-use models::pointpillars::{Engine, PointPillars, PointPillarsConfig};
+use models::pointpillars::{PointPillars, PointPillarsConfig};
+use models::Engine;
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -357,7 +357,7 @@ mod tests {
             };
             // about N(0, 1): the sum of 12 uniforms less 6
             let mut normal = move || (0..12).map(|_| uniform(0.0, 1.0)).sum::<f64>() - 6.0;
-            let mut draw = |n: usize, f: &mut dyn FnMut() -> f64| (0..n).map(|_| f() as f32).collect::<Vec<f32>>();
+            let draw = |n: usize, f: &mut dyn FnMut() -> f64| (0..n).map(|_| f() as f32).collect::<Vec<f32>>();
             let x = draw(rows * c, &mut || normal() * spread + mean);
             let g = draw(rows * c, &mut || normal());
             let gamma = draw(c, &mut || 1.0 + 0.5 * (normal() / 3.0).clamp(-1.0, 1.0));

@@ -9,7 +9,7 @@
 //! up to 496 x 432) that runs at 45-150 GFLOP/s on two AVX-512 cores, where the same
 //! multiply-adds as plain products reach about 300.
 
-use crate::pointpillars::inference::FoldedLayer;
+use crate::fold::FoldedLayer;
 use burn::nn::conv::ConvTranspose2d;
 use gemm::Parallelism;
 use rayon::prelude::*;

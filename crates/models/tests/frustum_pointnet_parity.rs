@@ -9,7 +9,7 @@ mod common;
 
 use burn::tensor::{Device, Tensor};
 use common::{read_safetensors, rel_err, St};
-use fusion::sampling::{CpuSamplingOps, SamplingOps};
+use point_ops::sampling::{CpuSamplingOps, SamplingOps};
 use models::frustum_pointnet::{decode, FrustumPointNet, FrustumPointNetConfig, ReplayDraws};
 use std::collections::BTreeMap;
 use std::path::PathBuf;

@@ -13,7 +13,8 @@
 mod common;
 use burn::tensor::Device;
 use common::*;
-use models::pointpillars::{to_vec, Engine, PointPillars, PointPillarsConfig, RawBox};
+use models::pointpillars::{PointPillars, PointPillarsConfig, RawBox};
+use models::{to_vec, Engine};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -271,6 +272,28 @@ fn two_layer_pfn_engines_agree() {
         let (rel, _) = rel_err(&x, &y);
         assert!(rel <= 1e-5, "{name}: host vs Burn relative error {rel:.3e}");
     }
+}
+
+/// A layout the CPU engine does not run (a stride-3 backbone conv) runs on Burn on the CPU
+/// device, and the load says so; the stock layouts run on the CPU engine and say nothing.
+#[test]
+fn a_layout_the_cpu_engine_cannot_run_is_reported_not_switched_silently() {
+    let Some(f) = tiny() else { return };
+    let dev = Device::flex();
+    let stock = PointPillars::new_random(f.cfg.clone(), &dev).unwrap();
+    assert_eq!((stock.engine(), stock.engine_fallback()), (Engine::Host, None));
+    let mut cfg = f.cfg.clone();
+    cfg.layer_nums.truncate(1);
+    cfg.layer_strides = vec![3];
+    cfg.out_channels.truncate(1);
+    cfg.upsample_strides = vec![3];
+    cfg.neck_out_channels.truncate(1);
+    let odd = PointPillars::new_random(cfg, &dev).unwrap();
+    assert_eq!(odd.engine(), Engine::Burn);
+    let why = odd.engine_fallback().expect("the load reports the fallback");
+    assert!(why.contains("stride") && why.contains("Burn on the CPU"), "{why}");
+    // choosing the engine is not a fallback
+    assert_eq!(odd.with_engine(Engine::Burn).unwrap().engine_fallback(), None);
 }
 
 /// A sweep with no points in range (a blocked sensor, a cropped-away frame) runs on both engines

@@ -5,7 +5,7 @@
 mod common;
 use burn::tensor::Device;
 use common::*;
-use models::pointpillars::network::Layer;
+use models::layers::Layer;
 use models::{PointPillars, PointPillarsConfig};
 use std::collections::BTreeMap;
 

@@ -7,7 +7,7 @@
 //! ground-truth box" ([`PointOps::points_in_boxes`]); frustums with at most `min_points` points are
 //! dropped. Validation takes one copy without jitter.
 
-use fusion::point_ops::PointOps;
+use point_ops::crop::PointOps;
 use fusion::recovery::frustum::{frustum_points, frustum_yaw, to_frustum_frame};
 use geometry::{Box2d, Box3d, Calib, Class, ImageSize, View};
 use rand::{Rng, SeedableRng};

@@ -24,7 +24,7 @@ pub use loss::{LossKind, LossTerms, Targets};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
-use fusion::sampling::SamplingOps;
+use point_ops::sampling::SamplingOps;
 use models::frustum_pointnet::{Batch, Forward, FrustumPointNetConfig, FrustumPointNetNet, PointDraws};
 
 /// Errors of training.

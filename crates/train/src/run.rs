@@ -12,7 +12,7 @@ use crate::schedule::{Schedule, ScheduleConfig};
 use crate::{checkpoint, Error, LossKind, OptimConfig, Targets, Trainer};
 use burn::module::Module;
 use burn::tensor::Device;
-use fusion::sampling::SamplingOps;
+use point_ops::sampling::SamplingOps;
 use geometry::{iou_3d, Class};
 use models::frustum_pointnet::{predictions, Batch, FrustumPointNetConfig, FrustumPointNetNet, PointDraws, SeededDraws};
 use rand::seq::SliceRandom;
@@ -402,4 +402,61 @@ pub fn localizer_ious(loc: &dyn fusion::localizer::Localizer, samples: &[Sample]
         i = j;
     }
     Ok(out)
+}
+
+/// The trained localizer of checkpoint `best` against the geometric baseline, on `samples` (val
+/// objects with jittered 2D boxes) through Detection Recovery's localizer interface: each one's
+/// metrics, trained first.
+pub fn baseline_comparison(
+    root: &kitti::KittiRoot,
+    best: &Path,
+    net_cfg: &FrustumPointNetConfig,
+    samples: &[Sample],
+    device: &Device,
+    ops: std::sync::Arc<dyn SamplingOps + Send + Sync>,
+) -> Result<(ValMetrics, ValMetrics), Error> {
+    let io = |e: kitti::Error| Error::Train(e.to_string());
+    let mut frames = FrameGeometry::new();
+    for s in samples {
+        if !frames.contains_key(&s.frame) {
+            let left = root.left_size(&s.frame).map_err(io)?;
+            let right = root.right_size(&s.frame).map_err(io)?.unwrap_or(left);
+            frames.insert(s.frame.clone(), (root.calib(&s.frame).map_err(io)?, left, right));
+        }
+    }
+    let what = best.display().to_string();
+    let raw = std::fs::read(best).map_err(|e| Error::Train(format!("{what}: {e}")))?;
+    let bytes = checkpoint::strip_optimizer(raw, &what)?;
+    let trained = models::frustum_pointnet::FrustumPointNet::load_bytes(net_cfg.clone(), bytes, &what, &device.clone().inner(), ops)?;
+    let baseline = fusion::localizer::GeometricBaseline::default();
+    let a = ValMetrics::from_ious(&localizer_ious(&trained, samples, &frames)?);
+    let b = ValMetrics::from_ious(&localizer_ious(&baseline, samples, &frames)?);
+    Ok((a, b))
+}
+
+impl EpochRecord {
+    /// The epoch as one line for the terminal.
+    pub fn summary_line(&self) -> String {
+        let r = self;
+        let class = |c: usize| match r.val.class_mean_iou_3d[c] {
+            Some(v) => format!("{v:.3}"),
+            None => "-".into(),
+        };
+        let fit = match &r.fit {
+            Some(f) => format!("  train objects IoU_3D {:.4} (Car {})", f.mean_iou_3d, f.class_mean_iou_3d[2].map_or("-".into(), |v| format!("{v:.3}"))),
+            None => String::new(),
+        };
+        format!(
+            "epoch {:>3}: loss {:.4}  lr {:.2e}  {:.1} frustums/s  val IoU_3D {:.4} (Ped {} Cyc {} Car {}){fit}{}",
+            r.epoch + 1,
+            r.loss,
+            r.lr,
+            r.frustums_per_s,
+            r.val.mean_iou_3d,
+            class(0),
+            class(1),
+            class(2),
+            if r.best { "  best" } else { "" }
+        )
+    }
 }

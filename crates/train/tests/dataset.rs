@@ -2,7 +2,7 @@
 //! segmentation label equal to "inside the ground-truth box" in the frustum frame, the object on
 //! the frustum's axis, jittered copies that differ, and the same samples on every run.
 
-use fusion::point_ops::CpuPointOps;
+use point_ops::crop::CpuPointOps;
 use geometry::{Box3d, Class};
 use train::dataset::{root_samples, DatasetConfig, Sample};
 

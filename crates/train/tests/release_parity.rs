@@ -7,7 +7,7 @@
 //! tools/frustum_pointnet_reference/make_frustum_pointnet_fixtures.py). On Burn's CPU backend.
 
 use burn::tensor::Device;
-use fusion::sampling::CpuSamplingOps;
+use point_ops::sampling::CpuSamplingOps;
 use models::frustum_pointnet::weights::release_name;
 use models::frustum_pointnet::{Batch, FrustumPointNet, FrustumPointNetConfig, FrustumPointNetNet, ReplayDraws};
 use std::path::PathBuf;

@@ -5,8 +5,8 @@
 //! (truncated, foreign, missing or mis-shaped optimizer state) is an error naming the file.
 
 use burn::tensor::Device;
-use fusion::point_ops::CpuPointOps;
-use fusion::sampling::CpuSamplingOps;
+use point_ops::crop::CpuPointOps;
+use point_ops::sampling::CpuSamplingOps;
 use models::frustum_pointnet::{FrustumPointNetConfig, FrustumPointNetNet};
 use std::path::Path;
 use train::dataset::{root_samples, DatasetConfig, Sample};

@@ -6,7 +6,7 @@
 //!    corner to the epipolar line of the left one; Car pairs only with Car (gated entries cost
 //!    max + 1); linear sum assignment, all min(N, M) pairs kept (an optional distance gate).
 //! 2. Frustum proposal: both boxes enlarged by `enlarge` (half on each side), the points inside
-//!    both frustums ([`crate::point_ops::PointOps::frustum_crop`]); kept with more than `p_min`.
+//!    both frustums ([`point_ops::PointOps::frustum_crop`]); kept with more than `p_min`.
 //! 3. Points become (x, y, z, intensity, L) in the frustum frame ([`frustum`]); the
 //!    [`crate::localizer::Localizer`] regresses a box.
 //! 4. Verification ([`score`]): the box's unclamped projections must overlap an ORIGINAL 2D box
@@ -18,7 +18,7 @@ pub mod pairing;
 pub mod score;
 
 use crate::localizer::{Frustum, Localizer};
-use crate::point_ops::PointOps;
+use point_ops::PointOps;
 use geometry::{fundamental_matrix, Box2d, Calib, Det2d, Det3d, ImageSize};
 
 /// Every number of Detection Recovery; defaults are the paper's / the released code's.

@@ -249,7 +249,7 @@ pub fn iou_matrix_burn(boxes: &[Box4], device: &burn::tensor::Device) -> Result<
         let h = (e(b2).min_pair(e(y2.clone())) - e(b1).max_pair(e(y1.clone()))).clamp_min(0.0);
         let inter = w * h;
         let iou = inter.clone() / (e(area_a) + e(area.clone()) - inter);
-        out.extend(crate::pointpillars::to_vec(iou)?);
+        out.extend(crate::to_vec(iou)?);
     }
     Ok(out)
 }

@@ -5,9 +5,9 @@
 use super::network::{Bottleneck, FasterRcnnNet};
 use super::HostMap;
 use crate::cpu_engine::{add_upsampled, linear, max_pool_3x3_s2, subsample2, ConvAlgorithm, Epilogue, HostConv, Padded};
-use crate::pointpillars::inference::fold_conv;
-use crate::pointpillars::network::Layer;
-use crate::pointpillars::to_vec;
+use crate::fold::fold_conv;
+use crate::layers::Layer;
+use crate::to_vec;
 use crate::Error;
 use burn::nn::conv::Conv2d;
 use burn::nn::{BatchNorm, Linear};

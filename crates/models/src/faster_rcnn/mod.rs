@@ -20,11 +20,10 @@ pub mod roi_align;
 pub use config::FasterRcnnConfig;
 pub use preprocess::ImageU8;
 
-use crate::pointpillars::{to_vec, Engine};
+use crate::{to_vec, Engine};
 use crate::cpu_engine::ConvAlgorithm;
 use crate::Error;
 use boxes::Box4;
-use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
 use burn::tensor::{Device, Tensor, TensorData};
 use config::{RCNN_STDS, ROI_SIZE, RPN_STDS};
 use network::FasterRcnnNet;
@@ -111,11 +110,6 @@ fn host_map(t: Tensor<4>) -> Result<HostMap, Error> {
     Ok(HostMap { data: to_vec(t.permute([0, 2, 3, 1]))?, shape: [c, h, w] })
 }
 
-/// Burn paths back to mmdet's names for messages.
-fn torch_name(path: &str) -> String {
-    crate::pointpillars::weights::torch_name(path)
-}
-
 impl FasterRcnn {
     /// A network with random weights (benchmarks, shape tests).
     pub fn new_random(config: FasterRcnnConfig, device: &Device) -> Result<Self, Error> {
@@ -174,13 +168,7 @@ impl FasterRcnn {
     pub fn load_bytes(config: FasterRcnnConfig, bytes: Vec<u8>, what: &str, device: &Device) -> Result<Self, Error> {
         crate::guarded("Faster R-CNN: loading weights", device, || {
             let mut net = FasterRcnnNet::init(&config, device).map_err(Error::Config)?;
-            let mut store = SafetensorsStore::from_bytes(Some(bytes))
-                .with_from_adapter(PyTorchToBurnAdapter)
-                .skip_enum_variants(true)
-                .allow_partial(true)
-                .validate(false);
-            let result = net.load_from(&mut store).map_err(|e| Error::Weights(format!("{what}: {e}")))?;
-            crate::pointpillars::weights::check_named(&result, what, torch_name)?;
+            crate::weights::load(&mut net, crate::weights::Source::Bytes(bytes, what), crate::weights::TORCH)?;
             Self::from_net(config, net, device)
         })
     }

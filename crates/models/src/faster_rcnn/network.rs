@@ -4,7 +4,7 @@
 //! `Vec<ConvModule>`. BatchNorm runs on its running statistics (mmdet's `norm_eval`).
 
 use super::config::FasterRcnnConfig;
-use crate::pointpillars::network::Layer;
+use crate::layers::Layer;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};

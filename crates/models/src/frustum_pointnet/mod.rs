@@ -5,7 +5,7 @@
 //! use models::frustum_pointnet::{FrustumPointNet, FrustumPointNetConfig};
 //! use std::sync::Arc;
 //! let device = burn::tensor::Device::flex();
-//! let ops = Arc::new(fusion::sampling::CpuSamplingOps);
+//! let ops = Arc::new(point_ops::sampling::CpuSamplingOps);
 //! let loc = FrustumPointNet::load(FrustumPointNetConfig::release(), "localizer.safetensors".as_ref(), &device, ops)?;
 //! // `loc` implements fusion::localizer::Localizer: `hlcf fuse --localizer localizer.safetensors`
 //! # Ok::<(), models::Error>(())
@@ -25,7 +25,7 @@ pub use network::{Batch, Forward, FrustumPointNetNet, PointDraws, ReplayDraws, S
 use crate::Error;
 use burn::tensor::Device;
 use fusion::localizer::{Frustum, Localizer};
-use fusion::sampling::SamplingOps;
+use point_ops::sampling::SamplingOps;
 use geometry::Box3d;
 use std::path::Path;
 use std::sync::Arc;

@@ -6,7 +6,7 @@
 //! Layout: every per-point tensor is channels-last, `[points, channels]` with the batch folded
 //! into the rows (batch-major), so each 1x1 conv is one matrix product and the grouping of
 //! PointNet++ is a row gather. The point ops (farthest point sampling, ball query, three-NN)
-//! run on the host or the GPU through [`fusion::sampling::SamplingOps`]; their indices pick rows
+//! run on the host or the GPU through [`point_ops::sampling::SamplingOps`]; their indices pick rows
 //! here. The same code runs inference (BatchNorm on running statistics) and training (on an
 //! autodiff device, BatchNorm on batch statistics, as PyTorch's `train()`).
 
@@ -20,7 +20,7 @@ use burn::nn::conv::{Conv1d, Conv1dConfig, Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use fusion::sampling::{three_nn_sqrt, SamplingOps};
+use point_ops::sampling::{three_nn_sqrt, SamplingOps};
 
 /// mmcv's `ConvModule` with a 1x1 `Conv2d` (the SA and FP MLPs): conv, BN, ReLU.
 #[derive(Module, Debug)]

@@ -1,27 +1,21 @@
 //! Weight loading from safetensors with the release's names (as `weights_convert --model
 //! frustum-pointnet-release` writes them). The one rename: mmcv's `Sequential` entries
 //! `layer<k>` are `Vec` indices here. Every gap is an error naming the release's keys
-//! ([`crate::pointpillars::weights::check_named`]).
+//! ([`crate::weights::check_named`]).
 
 use super::network::FrustumPointNetNet;
-use crate::pointpillars::weights::check_named;
+use crate::weights::{Naming, Source};
 use crate::Error;
-use burn::store::{ApplyResult, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
+use burn::store::ApplyResult;
 use std::path::Path;
 
-fn store_options(store: SafetensorsStore) -> SafetensorsStore {
-    store
-        .with_key_remapping(r"\.layer(\d+)\.", ".$1.")
-        .with_from_adapter(PyTorchToBurnAdapter)
-        .skip_enum_variants(true)
-        .allow_partial(true)
-        .validate(false)
-}
+/// The release's keys: `layer<k>` entries are indices, BN's weight/bias are gamma/beta.
+pub const RELEASE: Naming = Naming { remap: Some((r"\.layer(\d+)\.", ".$1.")), checkpoint_name: release_name };
 
 /// A Burn path back to the release's key: `mlps.0.1.conv` -> `mlps.0.layer1.conv` in the SA
 /// modules, `mlps.1.conv` -> `mlps.layer1.conv` in the FP modules, BN's gamma/beta -> weight/bias.
 pub fn release_name(path: &str) -> String {
-    let path = crate::pointpillars::weights::torch_name(path);
+    let path = crate::weights::torch_name(path);
     let parts: Vec<&str> = path.split('.').collect();
     let mut out: Vec<String> = Vec::with_capacity(parts.len());
     let mut i = 0;
@@ -47,23 +41,14 @@ pub fn release_name(path: &str) -> String {
     out.join(".")
 }
 
-fn load(net: &mut FrustumPointNetNet, mut store: SafetensorsStore, what: &str) -> Result<ApplyResult, Error> {
-    let result = net.load_from(&mut store).map_err(|e| Error::Weights(format!("{what}: {e}")))?;
-    check_named(&result, what, release_name)?;
-    Ok(result)
-}
-
 /// Load `path` into `net`, checking that every key is accounted for.
 pub fn load_safetensors(net: &mut FrustumPointNetNet, path: &Path) -> Result<ApplyResult, Error> {
-    if !path.is_file() {
-        return Err(Error::Weights(format!("{}: no such file", path.display())));
-    }
-    load(net, store_options(SafetensorsStore::from_file(path)), &path.display().to_string())
+    crate::weights::load(net, Source::File(path), RELEASE)
 }
 
 /// Load safetensors bytes into `net` (same checks as [`load_safetensors`]).
 pub fn load_safetensors_bytes(net: &mut FrustumPointNetNet, bytes: Vec<u8>, what: &str) -> Result<ApplyResult, Error> {
-    load(net, store_options(SafetensorsStore::from_bytes(Some(bytes))), what)
+    crate::weights::load(net, Source::Bytes(bytes, what), RELEASE)
 }
 
 #[cfg(test)]

@@ -2,7 +2,8 @@
 //! the host. The PFN's per-pillar products and max, the backbone's 3x3 convs (ReLU), the neck's
 //! deconvolutions (kernel = stride) into one channels-last map, and the head's 1x1 convs.
 
-use super::inference::{Folded, FoldedLayer};
+use super::inference::Folded;
+use crate::fold::FoldedLayer;
 use super::postprocess::HeadMaps;
 use super::voxel::Voxels;
 use crate::cpu_engine::{matmul, Epilogue, HostConv, HostUp, View};

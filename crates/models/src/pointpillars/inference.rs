@@ -10,109 +10,23 @@
 //! Same function as the modules (parity tests compare both with mmdet3d); on flex it removes
 //! about half the time of a forward, the deconvolution and the concatenation being the worst.
 
-use super::network::{Layer, PointPillarsNet};
+use super::network::PointPillarsNet;
+use crate::engine::to_vec as host;
+use crate::fold::{bn_affine, fold_conv, fold_deconv, scale_out_channels, FoldedLayer};
+use crate::layers::Layer;
 use crate::Error;
 use burn::module::Param;
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
-use burn::nn::{BatchNorm, Linear};
+use burn::nn::Linear;
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
-
-/// Host copy of a tensor's values.
-fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, Error> {
-    crate::pointpillars::to_vec(t)
-}
-
-/// BatchNorm (eval) as y = x * scale + shift, in f64.
-fn bn_affine(bn: &BatchNorm) -> Result<(Vec<f64>, Vec<f64>), Error> {
-    let g = host(bn.gamma.val())?;
-    let b = host(bn.beta.val())?;
-    let m = host(bn.running_mean.value())?;
-    let v = host(bn.running_var.value())?;
-    let scale: Vec<f64> = g.iter().zip(&v).map(|(&g, &v)| g as f64 / (v as f64 + bn.epsilon).sqrt()).collect();
-    let shift = b.iter().zip(&m).zip(&scale).map(|((&b, &m), &s)| b as f64 - m as f64 * s).collect();
-    Ok((scale, shift))
-}
 
 fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
     Tensor::from_data(TensorData::new(values, shape), device)
 }
 
-/// Multiply the weight values along the output-channel axis `axis` of `shape` by `scale`.
-fn scale_out_channels(w: &mut [f32], shape: &[usize], axis: usize, scale: &[f64]) {
-    let inner: usize = shape[axis + 1..].iter().product();
-    let c = shape[axis];
-    for (i, x) in w.iter_mut().enumerate() {
-        *x = (*x as f64 * scale[(i / inner) % c]) as f32;
-    }
-}
-
 fn layout_error(what: &str) -> Error {
     Error::Config(format!("{what}: expected the mmdet3d layout (conv/deconv, BatchNorm, ReLU)"))
-}
-
-/// A conv (or deconv) with its BatchNorm folded in, weights on the host in the module's layout
-/// (conv [Co, Ci, kh, kw], deconv [Ci, Co, kh, kw]); ReLU follows.
-#[derive(Debug, Clone)]
-pub struct FoldedLayer<M> {
-    pub weight: Vec<f32>,
-    pub shape: [usize; 4],
-    pub bias: Vec<f32>,
-    /// The module itself (stride, padding, ...): the template for the folded Burn layer.
-    pub module: M,
-}
-
-/// Fold `bn` into a 4-D weight whose output channels lie on `axis`, and its optional bias.
-fn fold<M>(module: M, weight: &Param<Tensor<4>>, bias: Option<&Param<Tensor<1>>>, axis: usize, bn: &BatchNorm) -> Result<FoldedLayer<M>, Error> {
-    let (scale, shift) = bn_affine(bn)?;
-    let shape = weight.dims();
-    let mut w = host(weight.val())?;
-    scale_out_channels(&mut w, &shape, axis, &scale);
-    let bias = match bias {
-        Some(b) => host(b.val())?.iter().zip(&scale).zip(&shift).map(|((&b, &s), &t)| (b as f64 * s + t) as f32).collect(),
-        None => shift.iter().map(|&t| t as f32).collect(),
-    };
-    Ok(FoldedLayer { weight: w, shape, bias, module })
-}
-
-pub(crate) fn fold_conv(conv: &Conv2d, bn: &BatchNorm) -> Result<FoldedLayer<Conv2d>, Error> {
-    fold(conv.clone(), &conv.weight, conv.bias.as_ref(), 0, bn)
-}
-
-fn fold_deconv(deconv: &ConvTranspose2d, bn: &BatchNorm) -> Result<FoldedLayer<ConvTranspose2d>, Error> {
-    if deconv.groups != 1 {
-        // the weight's axis 1 would hold Co / groups channels: not mmdet3d's SECONDFPN
-        return Err(Error::Config(format!("neck: grouped deconvolution (groups {}) is not supported", deconv.groups)));
-    }
-    fold(deconv.clone(), &deconv.weight, deconv.bias.as_ref(), 1, bn)
-}
-
-impl FoldedLayer<ConvTranspose2d> {
-    /// The stride when kernel == stride with no padding, dilation or groups (each output pixel
-    /// comes from one input pixel), else None.
-    pub fn pixel_shuffle_stride(&self) -> Option<usize> {
-        let d = &self.module;
-        let [_, _, kh, kw] = self.shape;
-        let [s, sw] = d.stride;
-        let plain = kh == s && kw == sw && s == sw && d.padding == [0, 0] && d.padding_out == [0, 0]
-            && d.dilation == [1, 1] && d.groups == 1;
-        plain.then_some(s)
-    }
-
-    /// Weights as [Cout * s * s, Cin], rows (co, i, j) (see [`Self::pixel_shuffle_stride`]).
-    pub fn as_matrix(&self, s: usize) -> Vec<f32> {
-        let [cin, cout, _, _] = self.shape;
-        let k2 = s * s;
-        let mut m = vec![0f32; cout * k2 * cin];
-        for ci in 0..cin {
-            for co in 0..cout {
-                for ij in 0..k2 {
-                    m[(co * k2 + ij) * cin + ci] = self.weight[(ci * cout + co) * k2 + ij];
-                }
-            }
-        }
-        m
-    }
 }
 
 /// The PFN's linear layers with BatchNorm folded in: weight [Cin, Cout], bias [Cout], ReLU.
@@ -178,7 +92,7 @@ impl Folded {
             let [Layer::Deconv(dc), Layer::Norm(n), Layer::Relu(_)] = d.as_slice() else {
                 return Err(layout_error(&format!("neck.deblocks.{di}")));
             };
-            ups.push(fold_deconv(dc, n)?);
+            ups.push(fold_deconv(dc, n).map_err(|e| e.within(&format!("neck.deblocks.{di}")))?);
         }
 
         let chunks: Vec<usize> = ups.iter().map(|u| u.shape[1]).collect();

@@ -11,7 +11,7 @@
 //!
 //! Host: voxelization, the PFN's input decoration, anchors, decoding, NMS (all in f32 as
 //! mmdet3d). The network (PFN, scatter, backbone, neck, head) runs on one of two engines
-//! ([`Engine`]): Burn tensors on the model's device, or, on the CPU, the host engine of
+//! ([`crate::Engine`]): Burn tensors on the model's device, or, on the CPU, the host engine of
 //! [`host`] (the same folded weights, a few times faster than flex's convolutions).
 
 pub mod config;
@@ -20,7 +20,6 @@ pub mod inference;
 pub mod network;
 pub mod postprocess;
 pub mod voxel;
-pub mod weights;
 
 pub use config::PointPillarsConfig;
 pub use host::HostNet;
@@ -29,19 +28,10 @@ pub use network::{HeadOutput, Intermediates, PointPillarsNet};
 pub use postprocess::{HeadMaps, RawBox};
 pub use voxel::Voxels;
 
-use crate::Error;
+use crate::{to_vec, Engine, Error};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use geometry::Det3d;
 use std::path::Path;
-
-/// Which code runs the network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Engine {
-    /// Burn tensors on the model's device (wgpu, or flex on the CPU).
-    Burn,
-    /// The host engine ([`host`]): CPU only, the default on `Device::flex()`.
-    Host,
-}
 
 /// A PointPillars detector on one device.
 #[derive(Debug)]
@@ -53,6 +43,9 @@ pub struct PointPillars {
     runner: Runner,
     device: Device,
     anchors: Vec<[f32; 7]>,
+    /// Why the CPU engine, the default on the CPU device, does not run this network (Burn on
+    /// flex does): said at load, never a silent switch of engine and speed.
+    engine_fallback: Option<String>,
 }
 
 /// The engine that runs the network, with its copy of the folded weights.
@@ -85,18 +78,23 @@ impl PointPillars {
         let [h, w] = config.head_size();
         let anchors = postprocess::anchors(&config, h, w);
         let folded = Folded::new(&net)?;
-        let host = (*device == Device::flex()).then(|| HostNet::new(&folded));
-        let runner = match host {
-            Some(Ok(h)) => Runner::Host(h),
-            _ => Runner::Burn(InferenceNet::new(&folded, device)),
+        let (runner, engine_fallback) = match (*device == Device::flex()).then(|| HostNet::new(&folded)) {
+            Some(Ok(h)) => (Runner::Host(h), None),
+            Some(Err(why)) => {
+                let note = format!("the CPU engine does not run this network ({why}); Burn on the CPU (flex) runs it, several times slower");
+                (Runner::Burn(InferenceNet::new(&folded, device)), Some(note))
+            }
+            None => (Runner::Burn(InferenceNet::new(&folded, device)), None),
         };
-        Ok(PointPillars { config, net, runner, device: device.clone(), anchors })
+        Ok(PointPillars { config, net, runner, device: device.clone(), anchors, engine_fallback })
     }
 
     /// Run the network on `engine` instead (the host engine needs the CPU device and a layout
     /// it supports: 3x3 convs of stride 1 or 2, deconvolutions with kernel = stride).
     pub fn with_engine(mut self, engine: Engine) -> Result<Self, Error> {
         if engine == self.engine() {
+            // the engine is the caller's choice now, not a fallback
+            self.engine_fallback = None;
             return Ok(self);
         }
         let folded = Folded::new(&self.net)?;
@@ -111,7 +109,14 @@ impl PointPillars {
                 Runner::Host(host)
             }
         };
+        // the engine is the caller's choice now, not a fallback
+        self.engine_fallback = None;
         Ok(self)
+    }
+
+    /// Why the CPU device runs this network on Burn instead of the CPU engine, if it does.
+    pub fn engine_fallback(&self) -> Option<&str> {
+        self.engine_fallback.as_deref()
     }
 
     pub fn engine(&self) -> Engine {
@@ -128,7 +133,7 @@ impl PointPillars {
         config.validate()?;
         crate::guarded("PointPillars: loading weights", device, || {
             let mut net = PointPillarsNet::init(&config, device);
-            weights::load_safetensors(&mut net, weights)?;
+            crate::weights::load(&mut net, crate::weights::Source::File(weights), crate::weights::TORCH)?;
             Self::from_net(config, net, device)
         })
     }
@@ -138,7 +143,7 @@ impl PointPillars {
         config.validate()?;
         crate::guarded("PointPillars: loading weights", device, || {
             let mut net = PointPillarsNet::init(&config, device);
-            weights::load_safetensors_bytes(&mut net, bytes, "<memory>")?;
+            crate::weights::load(&mut net, crate::weights::Source::Bytes(bytes, "<memory>"), crate::weights::TORCH)?;
             Self::from_net(config, net, device)
         })
     }
@@ -318,9 +323,4 @@ fn head_output(f: inference::FlatHead) -> HeadOutput {
         t.reshape([1, c, f.h, f.w])
     };
     HeadOutput { cls_score: shape(f.cls_score), bbox_pred: shape(f.bbox_pred), dir_cls_pred: shape(f.dir_cls_pred) }
-}
-
-/// A float tensor's values on the host.
-pub fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, Error> {
-    t.into_data().try_into_vec::<f32>().map_err(|e| Error::Backend(format!("{e:?}")))
 }

@@ -4,38 +4,12 @@
 //! `backbone.blocks[0][1]` (a BatchNorm, whose `gamma` the PyTorch adapter finds as `weight`).
 
 use super::config::PointPillarsConfig;
+use crate::layers::{sequential, Layer};
 use burn::module::Module;
-use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
+use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d, Relu};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor};
-
-/// One entry of an `nn.Sequential`.
-#[derive(Module, Debug)]
-pub enum Layer {
-    Conv(Conv2d),
-    Deconv(ConvTranspose2d),
-    Norm(BatchNorm),
-    Relu(Relu),
-}
-
-impl Layer {
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        match self {
-            Layer::Conv(m) => m.forward(x),
-            Layer::Deconv(m) => m.forward(x),
-            Layer::Norm(m) => m.forward(x),
-            Layer::Relu(_) => relu(x),
-        }
-    }
-}
-
-fn sequential(layers: &[Layer], mut x: Tensor<4>) -> Tensor<4> {
-    for l in layers {
-        x = l.forward(x);
-    }
-    x
-}
 
 /// `voxel_encoder.pfn_layers.i`: Linear (no bias) + BN1d + ReLU, then max over the points.
 #[derive(Module, Debug)]

@@ -11,7 +11,7 @@
 //! - Three NN: `three_nn_cuda_kernel.cuh`, lines 34-57 (strict `<` cascade, 1e40 start, index 0);
 //!   the kernel writes squared distances, `mmcv/ops/three_nn.py` returns their sqrt.
 
-use fusion::sampling::{dist2, fps_block_size, three_nn_sqrt, CpuSamplingOps, SamplingError, SamplingOps};
+use point_ops::sampling::{dist2, fps_block_size, three_nn_sqrt, CpuSamplingOps, SamplingError, SamplingOps};
 
 fn xs(v: &[f32]) -> Vec<[f32; 3]> {
     v.iter().map(|&x| [x, 0.0, 0.0]).collect()
@@ -156,7 +156,7 @@ fn bad_inputs_are_errors_and_empty_inputs_are_empty() {
     assert_eq!(ops.three_nn(&[], &pts, 1), Ok((vec![], vec![])));
     // Errors name the problem.
     // More samples than points are allowed, but bounded.
-    let too_many = fusion::sampling::MAX_FPS_SAMPLES + 1;
+    let too_many = point_ops::sampling::MAX_FPS_SAMPLES + 1;
     assert_eq!(ops.furthest_point_sample(&pts, 1, too_many), Err(SamplingError::TooLarge { what: "farthest point sampling" }));
     let e = ops.furthest_point_sample(&[], 1, 5).unwrap_err().to_string();
     assert!(e.contains("5 points from 0"), "{e}");

@@ -1,45 +1,66 @@
-//! Weight loading from safetensors with mmdet3d's names.
+//! Loading a network's weights from safetensors with the checkpoint's own names (as
+//! `weights_convert` writes them), for every model.
 //!
 //! burn-store skips what it cannot place without complaint when partial loading is allowed,
 //! and reports only missing Burn parameters otherwise. Here its full [`ApplyResult`] is checked:
 //! any missing parameter, mis-shaped or mis-typed tensor, or unused tensor in the file
 //! (BatchNorm's `num_batches_tracked` counters aside) is an error that names the keys.
 
-use super::network::PointPillarsNet;
 use crate::Error;
 use burn::store::{ApplyError, ApplyResult, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
 use std::path::Path;
 
-fn store_options(store: SafetensorsStore) -> SafetensorsStore {
-    store
-        .with_from_adapter(PyTorchToBurnAdapter)
-        .skip_enum_variants(true)
-        .allow_partial(true)
-        .validate(false)
+/// Where the weights come from.
+pub enum Source<'a> {
+    File(&'a Path),
+    /// Bytes in memory, with the name errors give them.
+    Bytes(Vec<u8>, &'a str),
 }
 
-/// Load `path` into `net`, checking that every key is accounted for.
-pub fn load_safetensors(net: &mut PointPillarsNet, path: &Path) -> Result<ApplyResult, Error> {
-    if !path.is_file() {
-        return Err(Error::Weights(format!("{}: no such file", path.display())));
+impl Source<'_> {
+    fn name(&self) -> String {
+        match self {
+            Source::File(p) => p.display().to_string(),
+            Source::Bytes(_, what) => what.to_string(),
+        }
     }
-    let mut store = store_options(SafetensorsStore::from_file(path));
-    let result = net
-        .load_from(&mut store)
-        .map_err(|e| Error::Weights(format!("{}: {e}", path.display())))?;
-    check(&result, &path.display().to_string())?;
-    Ok(result)
 }
 
-/// Load safetensors bytes into `net` (same checks as [`load_safetensors`]).
-pub fn load_safetensors_bytes(net: &mut PointPillarsNet, bytes: Vec<u8>, what: &str) -> Result<ApplyResult, Error> {
-    let mut store = store_options(SafetensorsStore::from_bytes(Some(bytes)));
+/// How a model's checkpoint keys differ from its Burn paths.
+#[derive(Clone, Copy)]
+pub struct Naming {
+    /// A regex and its replacement applied to the file's keys before they are placed, if any.
+    pub remap: Option<(&'static str, &'static str)>,
+    /// A Burn path back to the checkpoint's key, for messages.
+    pub checkpoint_name: fn(&str) -> String,
+}
+
+/// PyTorch's names as they are (BatchNorm's `weight` / `bias` are Burn's `gamma` / `beta`).
+pub const TORCH: Naming = Naming { remap: None, checkpoint_name: torch_name };
+
+/// Load `source` into `net`, checking that every key is accounted for.
+pub fn load<M: ModuleSnapshot>(net: &mut M, source: Source<'_>, naming: Naming) -> Result<ApplyResult, Error> {
+    let what = source.name();
+    let store = match source {
+        Source::File(path) => {
+            if !path.is_file() {
+                return Err(Error::Weights(format!("{what}: no such file")));
+            }
+            SafetensorsStore::from_file(path)
+        }
+        Source::Bytes(bytes, _) => SafetensorsStore::from_bytes(Some(bytes)),
+    };
+    let store = match naming.remap {
+        Some((from, to)) => store.with_key_remapping(from, to),
+        None => store,
+    };
+    let mut store = store.with_from_adapter(PyTorchToBurnAdapter).skip_enum_variants(true).allow_partial(true).validate(false);
     let result = net.load_from(&mut store).map_err(|e| Error::Weights(format!("{what}: {e}")))?;
-    check(&result, what)?;
+    check_named(&result, &what, naming.checkpoint_name)?;
     Ok(result)
 }
 
-/// Burn paths back to mmdet3d names for messages (BatchNorm's gamma/beta are weight/bias).
+/// Burn paths back to PyTorch's names for messages (BatchNorm's gamma/beta are weight/bias).
 pub fn torch_name(path: &str) -> String {
     if let Some(p) = path.strip_suffix(".gamma") {
         format!("{p}.weight")
@@ -50,12 +71,8 @@ pub fn torch_name(path: &str) -> String {
     }
 }
 
-/// Turn every gap in a load into an error naming the keys.
-pub fn check(result: &ApplyResult, what: &str) -> Result<(), Error> {
-    check_named(result, what, torch_name)
-}
-
-/// [`check`], with the model's own map from Burn paths back to the checkpoint's names.
+/// Turn every gap in a load into an error naming the keys, by the model's own map from Burn paths
+/// back to the checkpoint's names.
 pub fn check_named(result: &ApplyResult, what: &str, torch_name: fn(&str) -> String) -> Result<(), Error> {
     let mut problems = Vec::new();
     if !result.missing.is_empty() {

@@ -2,9 +2,10 @@
 //! the documented f32 arithmetic (what a GPU twin must also match), agreement with a naive f64
 //! projection up to points on a box edge, and points-in-boxes against `Box3d::contains`.
 
+#[path = "../../fusion/tests/recovery_common/mod.rs"]
 mod recovery_common;
 
-use fusion::point_ops::{projection_matrices_f32, BoxParamsF32, CpuPointOps, ImageBoxF32, PointOps};
+use point_ops::crop::{projection_matrices_f32, BoxParamsF32, CpuPointOps, ImageBoxF32, PointOps};
 use geometry::{Box2d, Box3d, Calib, View};
 use nalgebra::Vector3;
 use recovery_common::*;

@@ -1,0 +1,129 @@
+//! The networks of a `detect` or `bench` run, loaded once on one device with the point ops and
+//! the localizer that share it.
+
+use crate::branches::{score_thresholds, LIDAR_SCORE_THRESHOLDS};
+use crate::device::{self, DeviceChoice};
+use crate::localizer::{frustum_localizer, frustum_localizer_from_bytes, localizer_config, random_localizer_bytes};
+use crate::panics::with_quiet;
+use crate::weights::{classes_of, contract_of, faster_rcnn_config, net_weights, pointpillars_config, WeightSource};
+use anyhow::{bail, Context, Result};
+use fusion::localizer::{GeometricBaseline, Localizer};
+use geometry::Class;
+use models::faster_rcnn::FasterRcnn;
+use std::path::PathBuf;
+
+/// The networks' weights and settings (what `hlcf detect` and `hlcf bench` take; with the
+/// `clap` feature, their command-line flags).
+#[derive(Debug, Clone)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
+pub struct NetSettings {
+    /// PointPillars weights (mmdet3d .pth or weights_convert's .safetensors); required but with
+    /// `hlcf bench --random-weights`.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub lidar_weights: Option<PathBuf>,
+    /// PointPillars model config (JSON); default: the stock KITTI 3-class model.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub lidar_model_config: Option<PathBuf>,
+    /// The key list a PointPillars .pth must match; default: the stock model's.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub lidar_keys: Option<PathBuf>,
+    /// Keep LiDAR boxes with at least these scores (Pedestrian, Cyclist, Car), as `hlcf lidar`.
+    #[cfg_attr(feature = "clap", arg(long, value_delimiter = ',', default_values_t = LIDAR_SCORE_THRESHOLDS))]
+    pub lidar_score_thresholds: Vec<f64>,
+    /// Faster R-CNN weights (mmdet .pth or .safetensors); required but with `hlcf bench
+    /// --random-weights`.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub rgb_weights: Option<PathBuf>,
+    /// Faster R-CNN model config (JSON); default: the release's.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub rgb_model_config: Option<PathBuf>,
+    /// The key list a Faster R-CNN .pth must match; default: the release model's.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub rgb_keys: Option<PathBuf>,
+    /// Detection Recovery's localizer (Frustum PointNet weights); default: the geometric baseline.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub localizer: Option<PathBuf>,
+}
+
+impl Default for NetSettings {
+    fn default() -> Self {
+        NetSettings {
+            lidar_weights: None,
+            lidar_model_config: None,
+            lidar_keys: None,
+            lidar_score_thresholds: LIDAR_SCORE_THRESHOLDS.to_vec(),
+            rgb_weights: None,
+            rgb_model_config: None,
+            rgb_keys: None,
+            localizer: None,
+        }
+    }
+}
+
+impl NetSettings {
+    /// Every file the settings read (an output must not overwrite any of them).
+    pub fn inputs(&self) -> Vec<&std::path::Path> {
+        [&self.lidar_weights, &self.rgb_weights, &self.lidar_model_config, &self.rgb_model_config, &self.localizer]
+            .into_iter()
+            .filter_map(|p| p.as_deref())
+            .collect()
+    }
+}
+
+/// Everything loaded once: the device, the networks, the point ops and the localizer.
+pub struct Networks {
+    pub device: burn::tensor::Device,
+    pub pp: models::PointPillars,
+    /// PointPillars' point cloud range (its input crop).
+    pub range: [f32; 6],
+    pub lidar_thresholds: [f64; 3],
+    pub frcnn: FasterRcnn,
+    /// Our class of each Faster R-CNN label.
+    pub classes: Vec<Class>,
+    pub ops: Box<dyn point_ops::PointOps>,
+    pub loc: Box<dyn Localizer>,
+}
+
+impl Networks {
+    /// Load the networks of `a` (or random weights, by `source`) on the device of `choice`.
+    pub fn load(a: &NetSettings, choice: DeviceChoice, source: WeightSource<'_>) -> Result<Self> {
+        let lidar_thresholds = score_thresholds(&a.lidar_score_thresholds, "--lidar-score-thresholds")?;
+        // one GPU context for the networks and the point kernels
+        let gpu = device::gpu_context(choice, "the networks and point kernels")?;
+        let device = device::burn_device_on(gpu.as_ref(), choice)?;
+        let pp_config = pointpillars_config(a.lidar_model_config.as_deref())?;
+        let range = pp_config.point_cloud_range;
+        let pp_model = weights_convert::Model::PointPillarsKitti3Class;
+        let (pp_bytes, pp_what) = net_weights(source, a.lidar_weights.as_deref(), "--lidar-weights", pp_model, a.lidar_keys.as_deref())?;
+        let pp = models::PointPillars::load_bytes(pp_config, pp_bytes, &device)
+            .map_err(|e| with_quiet(e.into()))
+            .with_context(|| format!("loading {pp_what}"))?;
+        if let Some(why) = pp.engine_fallback() {
+            eprintln!("notice: PointPillars: {why}");
+        }
+        let rgb_config = faster_rcnn_config(a.rgb_model_config.as_deref())?;
+        let classes = classes_of(&rgb_config)?;
+        let (rgb_bytes, rgb_what) =
+            net_weights(source, a.rgb_weights.as_deref(), "--rgb-weights", contract_of(&rgb_config), a.rgb_keys.as_deref())?;
+        let frcnn = FasterRcnn::load_bytes(rgb_config, rgb_bytes, &rgb_what, &device).map_err(|e| with_quiet(e.into()))?;
+        let ops = device::point_ops_on(gpu.as_ref());
+        let loc: Box<dyn Localizer> = match (source, &a.localizer) {
+            (WeightSource::Files, Some(p)) => Box::new(frustum_localizer(p, gpu.as_ref(), choice)?),
+            (WeightSource::Files, None) | (WeightSource::Random(_, None), None) => Box::new(GeometricBaseline::default()),
+            (WeightSource::Random(..), Some(p)) => bail!("--random-weights replaces --localizer ({} given)", p.display()),
+            (WeightSource::Random(seed, Some(layout)), None) => {
+                let cfg = localizer_config(layout)?;
+                let bytes = random_localizer_bytes(&cfg, seed)?;
+                let what = format!("random weights (seed {seed}) of the {layout} layout");
+                Box::new(frustum_localizer_from_bytes(cfg, bytes, &what, gpu.as_ref(), choice)?)
+            }
+        };
+        eprintln!("networks on {}", if device::is_gpu(&device) { "the GPU (wgpu)" } else { "the CPU" });
+        Ok(Networks { device, pp, range, lidar_thresholds, frcnn, classes, ops, loc })
+    }
+
+    /// Whether the networks run on a GPU.
+    pub fn on_gpu(&self) -> bool {
+        device::is_gpu(&self.device)
+    }
+}
