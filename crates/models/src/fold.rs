@@ -6,8 +6,8 @@ use crate::engine::to_vec;
 use crate::Error;
 use burn::module::Param;
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
-use burn::nn::BatchNorm;
-use burn::tensor::Tensor;
+use burn::nn::{BatchNorm, Linear};
+use burn::tensor::{Device, Tensor, TensorData};
 
 
 /// BatchNorm (eval) as y = x * scale + shift, in f64.
@@ -91,5 +91,65 @@ impl FoldedLayer<ConvTranspose2d> {
             }
         }
         m
+    }
+}
+
+/// A conv without BatchNorm, as the folded form: its weights and its bias (zeros without one).
+pub fn plain_conv(conv: &Conv2d) -> Result<FoldedLayer<Conv2d>, Error> {
+    let shape = conv.weight.dims();
+    let bias = match &conv.bias {
+        Some(b) => to_vec(b.val())?,
+        None => vec![0.0; shape[0]],
+    };
+    Ok(FoldedLayer { weight: to_vec(conv.weight.val())?, shape, bias, module: conv.clone() })
+}
+
+impl FoldedLayer<Conv2d> {
+    /// The folded conv as a Burn layer on `device` (stride, padding, dilation of the module).
+    pub fn to_burn(&self, device: &Device) -> Conv2d {
+        Conv2d {
+            weight: Param::from_tensor(Tensor::from_data(TensorData::new(self.weight.clone(), self.shape), device)),
+            bias: Some(Param::from_tensor(Tensor::from_data(TensorData::new(self.bias.clone(), [self.bias.len()]), device))),
+            ..self.module.clone()
+        }
+    }
+}
+
+/// A linear layer's weights on the host: weight [cin, cout] (Burn's layout), bias [cout]; in the
+/// folded form where a BatchNorm followed it.
+#[derive(Debug, Clone)]
+pub struct FoldedLinear {
+    pub weight: Vec<f32>,
+    pub cin: usize,
+    pub cout: usize,
+    pub bias: Vec<f32>,
+}
+
+impl FoldedLinear {
+    /// A linear layer without BatchNorm as it is (its bias, or zeros without one).
+    pub fn plain(l: &Linear) -> Result<Self, Error> {
+        let [cin, cout] = l.weight.dims();
+        let bias = match &l.bias {
+            Some(b) => to_vec(b.val())?,
+            None => vec![0.0; cout],
+        };
+        Ok(FoldedLinear { weight: to_vec(l.weight.val())?, cin, cout, bias })
+    }
+
+    /// A linear layer without bias followed by `bn`, folded.
+    pub fn with_norm(l: &Linear, bn: &BatchNorm) -> Result<Self, Error> {
+        let (scale, shift) = bn_affine(bn)?;
+        let [cin, cout] = l.weight.dims();
+        let mut weight = to_vec(l.weight.val())?;
+        scale_out_channels(&mut weight, &[cin, cout], 1, &scale);
+        Ok(FoldedLinear { weight, cin, cout, bias: shift.iter().map(|&t| t as f32).collect() })
+    }
+
+    /// The layer as a Burn `Linear` on `device`.
+    pub fn to_burn(&self, device: &Device) -> Linear {
+        Linear {
+            weight: Param::from_tensor(Tensor::from_data(TensorData::new(self.weight.clone(), [self.cin, self.cout]), device)),
+            bias: Some(Param::from_tensor(Tensor::from_data(TensorData::new(self.bias.clone(), [self.cout]), device))),
+        }
     }
 }

@@ -219,35 +219,32 @@ fn full_size_parity() {
 /// Folding BatchNorm into the layers and the neck/head rewrites keep the function: the modules'
 /// own forward (mmdet3d's layer order, BatchNorm as such) against both engines, on the tiny
 /// fixture's weights (BatchNorm statistics calibrated on a real frame, so far from identity).
+/// The two executors (the CPU engine and Burn on flex) agree on every stage of the folded
+/// network, each of which the fixture tests hold to mmdet3d.
 #[test]
-fn engines_match_the_modules() {
+fn the_executors_agree_on_every_stage() {
     let Some(f) = tiny() else { return };
     let dev = Device::flex();
     let points: Vec<[f32; 4]> = f.io["points"].to_f32().chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
-    let m = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap();
-    let vox = m.voxelize(&points);
-    let [nx, ny, _] = m.config.grid_size();
-    let (pillars, flat) = m.pillar_inputs(&vox);
-    let want = m.net().forward_all(pillars, flat, nx, ny);
-    for engine in [Engine::Host, Engine::Burn] {
-        let m = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap().with_engine(engine).unwrap();
-        let got = m.forward_all(&vox).unwrap();
-        let mut pairs = vec![
-            ("pfn_out".to_string(), to_vec(got.pfn_out).unwrap(), to_vec(want.pfn_out.clone()).unwrap()),
-            ("canvas".into(), to_vec(got.canvas).unwrap(), to_vec(want.canvas.clone()).unwrap()),
-            ("neck_out".into(), to_vec(got.neck_out).unwrap(), to_vec(want.neck_out.clone()).unwrap()),
-            ("cls_score".into(), to_vec(got.head.cls_score).unwrap(), to_vec(want.head.cls_score.clone()).unwrap()),
-            ("bbox_pred".into(), to_vec(got.head.bbox_pred).unwrap(), to_vec(want.head.bbox_pred.clone()).unwrap()),
-            ("dir_cls_pred".into(), to_vec(got.head.dir_cls_pred).unwrap(), to_vec(want.head.dir_cls_pred.clone()).unwrap()),
-        ];
-        for (i, (g, w)) in got.backbone_out.into_iter().zip(want.backbone_out.clone()).enumerate() {
-            pairs.push((format!("backbone_out_{i}"), to_vec(g).unwrap(), to_vec(w).unwrap()));
-        }
-        for (name, g, w) in pairs {
-            assert_eq!(g.len(), w.len(), "{engine:?} {name}: sizes");
-            let (rel, _) = rel_err(&g, &w);
-            assert!(rel <= 1e-5, "{engine:?} {name}: relative error {rel:.3e} to the modules' forward");
-        }
+    let host = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap();
+    let burn = PointPillars::load(f.cfg.clone(), &f.weights, &dev).unwrap().with_engine(Engine::Burn).unwrap();
+    let vox = host.voxelize(&points);
+    let (got, want) = (host.forward_all(&vox).unwrap(), burn.forward_all(&vox).unwrap());
+    let mut pairs = vec![
+        ("pfn_out".to_string(), to_vec(got.pfn_out).unwrap(), to_vec(want.pfn_out).unwrap()),
+        ("canvas".into(), to_vec(got.canvas).unwrap(), to_vec(want.canvas).unwrap()),
+        ("neck_out".into(), to_vec(got.neck_out).unwrap(), to_vec(want.neck_out).unwrap()),
+        ("cls_score".into(), to_vec(got.head.cls_score).unwrap(), to_vec(want.head.cls_score).unwrap()),
+        ("bbox_pred".into(), to_vec(got.head.bbox_pred).unwrap(), to_vec(want.head.bbox_pred).unwrap()),
+        ("dir_cls_pred".into(), to_vec(got.head.dir_cls_pred).unwrap(), to_vec(want.head.dir_cls_pred).unwrap()),
+    ];
+    for (i, (g, w)) in got.backbone_out.into_iter().zip(want.backbone_out).enumerate() {
+        pairs.push((format!("backbone_out_{i}"), to_vec(g).unwrap(), to_vec(w).unwrap()));
+    }
+    for (name, g, w) in pairs {
+        assert_eq!(g.len(), w.len(), "{name}: sizes");
+        let (rel, _) = rel_err(&g, &w);
+        assert!(rel <= 1e-5, "{name}: CPU engine vs Burn relative error {rel:.3e}");
     }
 }
 

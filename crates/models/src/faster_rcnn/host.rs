@@ -1,39 +1,21 @@
-//! Faster R-CNN on the CPU engine ([`crate::cpu_engine`]): the ResNet with BatchNorm folded
-//! into its convs (each bottleneck's last conv adds the identity and takes the ReLU in its
-//! epilogue), the FPN, the RPN's convs and the RoI head's FC layers, from the loaded modules.
+//! Faster R-CNN on the CPU engine ([`crate::cpu_engine`]): the folded description
+//! ([`super::folded::Folded`]) in channels-last maps (each bottleneck's last conv adds the
+//! identity and takes the ReLU in its epilogue).
 
-use super::network::{Bottleneck, FasterRcnnNet};
+use super::folded::{Folded, FoldedBottleneck};
 use super::HostMap;
 use crate::cpu_engine::{add_upsampled, linear, max_pool_3x3_s2, subsample2, ConvAlgorithm, Epilogue, HostConv, Padded};
-use crate::fold::fold_conv;
-use crate::layers::Layer;
-use crate::to_vec;
+use crate::fold::{FoldedLayer, FoldedLinear};
 use crate::Error;
 use burn::nn::conv::Conv2d;
-use burn::nn::{BatchNorm, Linear};
 
-fn folded(conv: &Conv2d, bn: &BatchNorm, algo: ConvAlgorithm) -> Result<HostConv, Error> {
-    let f = fold_conv(conv, bn)?;
-    HostConv::from_weights(&f.weight, f.shape, &f.bias, conv.stride[0]).and_then(|c| c.with_algorithm(algo)).map_err(Error::Config)
+fn host_conv(f: &FoldedLayer<Conv2d>, algo: ConvAlgorithm) -> Result<HostConv, Error> {
+    HostConv::from_weights(&f.weight, f.shape, &f.bias, f.module.stride[0]).and_then(|c| c.with_algorithm(algo)).map_err(Error::Config)
 }
 
-fn plain(conv: &Conv2d, algo: ConvAlgorithm) -> Result<HostConv, Error> {
-    let shape = conv.weight.dims();
-    let w = to_vec(conv.weight.val())?;
-    let b = match &conv.bias {
-        Some(b) => to_vec(b.val())?,
-        None => vec![0.0; shape[0]],
-    };
-    HostConv::from_weights(&w, shape, &b, conv.stride[0]).and_then(|c| c.with_algorithm(algo)).map_err(Error::Config)
-}
-
-fn host_linear(l: &Linear) -> Result<(Vec<f32>, Vec<f32>, usize), Error> {
-    let [k, n] = l.weight.dims();
-    let b = match &l.bias {
-        Some(b) => to_vec(b.val())?,
-        None => vec![0.0; n],
-    };
-    Ok((to_vec(l.weight.val())?, b, k))
+/// (weight [in, out], bias, in): the CPU engine's linear layer.
+fn host_linear(l: &FoldedLinear) -> (Vec<f32>, Vec<f32>, usize) {
+    (l.weight.clone(), l.bias.clone(), l.cin)
 }
 
 #[derive(Debug)]
@@ -45,17 +27,12 @@ struct HostBottleneck {
 }
 
 impl HostBottleneck {
-    fn new(b: &Bottleneck, algo: ConvAlgorithm) -> Result<Self, Error> {
-        let down = match b.downsample.as_slice() {
-            [] => None,
-            [Layer::Conv(c), Layer::Norm(n)] => Some(folded(c, n, algo)?),
-            _ => return Err(Error::Config("a bottleneck's downsample is not (conv, BatchNorm)".into())),
-        };
+    fn new(b: &FoldedBottleneck, algo: ConvAlgorithm) -> Result<Self, Error> {
         Ok(HostBottleneck {
-            conv1: folded(&b.conv1, &b.bn1, algo)?,
-            conv2: folded(&b.conv2, &b.bn2, algo)?,
-            conv3: folded(&b.conv3, &b.bn3, algo)?,
-            down,
+            conv1: host_conv(&b.conv1, algo)?,
+            conv2: host_conv(&b.conv2, algo)?,
+            conv3: host_conv(&b.conv3, algo)?,
+            down: b.down.as_ref().map(|d| host_conv(d, algo)).transpose()?,
         })
     }
 
@@ -141,25 +118,25 @@ fn to_host_map(p: &Padded) -> HostMap {
 
 impl HostFasterRcnn {
     /// `algo`: how the stride-1 3x3 convs run ([`ConvAlgorithm::Auto`] unless comparing).
-    pub fn new(net: &FasterRcnnNet, algo: ConvAlgorithm) -> Result<Self, Error> {
-        let bb = &net.backbone;
-        let stages = [&bb.layer1, &bb.layer2, &bb.layer3, &bb.layer4]
+    pub fn new(f: &Folded, algo: ConvAlgorithm) -> Result<Self, Error> {
+        let stages = f
+            .stages
             .iter()
             .map(|s| s.iter().map(|b| HostBottleneck::new(b, algo)).collect::<Result<Vec<_>, _>>())
             .collect::<Result<Vec<_>, _>>()?;
-        let head = &net.roi_head.bbox_head;
+        let convs = |v: &[FoldedLayer<Conv2d>]| v.iter().map(|c| host_conv(c, algo)).collect::<Result<Vec<_>, _>>();
         Ok(HostFasterRcnn {
             pools: Default::default(),
-            stem: folded(&bb.conv1, &bb.bn1, algo)?,
+            stem: host_conv(&f.stem, algo)?,
             stages,
-            lateral: net.neck.lateral_convs.iter().map(|c| plain(&c.conv, algo)).collect::<Result<_, _>>()?,
-            fpn: net.neck.fpn_convs.iter().map(|c| plain(&c.conv, algo)).collect::<Result<_, _>>()?,
-            rpn_conv: plain(&net.rpn_head.rpn_conv, algo)?,
-            rpn_cls: plain(&net.rpn_head.rpn_cls, algo)?,
-            rpn_reg: plain(&net.rpn_head.rpn_reg, algo)?,
-            fcs: head.shared_fcs.iter().map(host_linear).collect::<Result<_, _>>()?,
-            fc_cls: host_linear(&head.fc_cls)?,
-            fc_reg: host_linear(&head.fc_reg)?,
+            lateral: convs(&f.lateral)?,
+            fpn: convs(&f.fpn)?,
+            rpn_conv: host_conv(&f.rpn_conv, algo)?,
+            rpn_cls: host_conv(&f.rpn_cls, algo)?,
+            rpn_reg: host_conv(&f.rpn_reg, algo)?,
+            fcs: f.fcs.iter().map(host_linear).collect(),
+            fc_cls: host_linear(&f.fc_cls),
+            fc_reg: host_linear(&f.fc_reg),
         })
     }
 

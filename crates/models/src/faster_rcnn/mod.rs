@@ -6,13 +6,16 @@
 //! NMS over levels ([`boxes`]), RoIAlign ([`roi_align`]), and the RoI head's class-specific
 //! decoding, rescaling to the original image and soft-NMS. Pre-processing is [`preprocess`].
 //!
-//! On the CPU device the network runs on the shared CPU engine ([`host`], BatchNorm folded);
-//! Burn's own modules on flex stay available (`with_engine(Engine::Burn)`) and are what runs on
-//! wgpu.
+//! The loaded modules ([`network`]) are described once with BatchNorm folded ([`folded`]), and
+//! that description runs on one of two executors: the shared CPU engine ([`host`], the default
+//! on the CPU device) or Burn ([`inference`]: what runs on wgpu; on flex with
+//! `with_engine(Engine::Burn)`).
 
 pub mod boxes;
 pub mod config;
+pub mod folded;
 pub mod host;
+pub mod inference;
 pub mod network;
 pub mod preprocess;
 pub mod roi_align;
@@ -101,8 +104,10 @@ pub struct FasterRcnn {
     pub config: FasterRcnnConfig,
     net: FasterRcnnNet,
     device: Device,
-    /// The CPU engine's copy of the weights (the default on `Device::flex()`), else Burn runs.
+    /// The executor, with its copy of the folded weights: the CPU engine's (the default on
+    /// `Device::flex()`) or Burn's. Exactly one is present.
     host: Option<host::HostFasterRcnn>,
+    burn: Option<inference::InferenceFrcnn>,
 }
 
 fn host_map(t: Tensor<4>) -> Result<HostMap, Error> {
@@ -119,23 +124,36 @@ impl FasterRcnn {
 
     /// Every constructor ends here: the CPU engine on the CPU device, else Burn on the device.
     fn from_net(config: FasterRcnnConfig, net: FasterRcnnNet, device: &Device) -> Result<Self, Error> {
-        let host = if *device == Device::flex() { Some(host::HostFasterRcnn::new(&net, ConvAlgorithm::Auto)?) } else { None };
-        Ok(FasterRcnn { config, net, device: device.clone(), host })
+        let f = folded::Folded::new(&net)?;
+        let (host, burn) = if *device == Device::flex() {
+            (Some(host::HostFasterRcnn::new(&f, ConvAlgorithm::Auto)?), None)
+        } else {
+            (None, Some(inference::InferenceFrcnn::new(&f, device)))
+        };
+        Ok(FasterRcnn { config, net, device: device.clone(), host, burn })
     }
 
     /// Run on `engine` instead (the CPU engine needs the CPU device).
     pub fn with_engine(mut self, engine: Engine) -> Result<Self, Error> {
-        self.host = match engine {
-            Engine::Burn => None,
-            Engine::Host if self.device != Device::flex() => {
-                return Err(Error::Config("the CPU engine runs on the CPU device (Device::flex()) only".into()))
-            }
-            Engine::Host => match self.host.take() {
-                Some(h) => Some(h),
-                None => Some(host::HostFasterRcnn::new(&self.net, ConvAlgorithm::Auto)?),
-            },
-        };
+        if engine == self.engine() {
+            return Ok(self);
+        }
+        if engine == Engine::Host && self.device != Device::flex() {
+            return Err(Error::Config("the CPU engine runs on the CPU device (Device::flex()) only".into()));
+        }
+        // one folded copy at a time
+        (self.host, self.burn) = (None, None);
+        let f = folded::Folded::new(&self.net)?;
+        match engine {
+            Engine::Burn => self.burn = Some(inference::InferenceFrcnn::new(&f, &self.device)),
+            Engine::Host => self.host = Some(host::HostFasterRcnn::new(&f, ConvAlgorithm::Auto)?),
+        }
         Ok(self)
+    }
+
+    /// The Burn executor (present whenever the CPU engine is not).
+    fn burn(&self) -> Result<&inference::InferenceFrcnn, Error> {
+        self.burn.as_ref().ok_or_else(|| Error::Config("Faster R-CNN: this model runs on the CPU engine, not Burn".into()))
     }
 
     /// The CPU engine with its stride-1 3x3 convs computed by `algo` (the default is
@@ -145,7 +163,7 @@ impl FasterRcnn {
             return Err(Error::Config("the conv algorithm is the CPU engine's: run it on the CPU engine".into()));
         }
         self.host = None; // one folded copy at a time
-        self.host = Some(host::HostFasterRcnn::new(&self.net, algo)?);
+        self.host = Some(host::HostFasterRcnn::new(&folded::Folded::new(&self.net)?, algo)?);
         Ok(self)
     }
 
@@ -221,8 +239,9 @@ impl FasterRcnn {
         let n = inputs.len();
         let data: Vec<f32> = inputs.iter().flat_map(|i| i.data.iter().copied()).collect();
         let x = Tensor::<4>::from_data(TensorData::new(data, [n, 3, ph, pw]), &self.device);
-        let (_, ps) = self.net.features(x);
-        let heads = self.net.rpn_head.forward(&ps);
+        let burn = self.burn()?;
+        let (_, ps) = burn.features(x);
+        let heads = burn.rpn(&ps);
         let mut out = Vec::with_capacity(n);
         for (b, input) in inputs.iter().enumerate() {
             let one = |t: &Tensor<4>| t.clone().narrow(0, b, 1);
@@ -298,14 +317,15 @@ impl FasterRcnn {
             return Ok((backbone, Neck::Host(neck), rpn));
         }
         let x = Tensor::<4>::from_data(TensorData::new(input.data.clone(), [1, 3, ph, pw]), &self.device);
-        let (cs, ps) = self.net.features(x);
+        let burn = self.burn()?;
+        let (cs, ps) = burn.features(x);
         let mut backbone = Vec::new();
         if keep_backbone {
             for c in cs {
                 backbone.push(host_map(c)?);
             }
         }
-        let heads = self.net.rpn_head.forward(&ps);
+        let heads = burn.rpn(&ps);
         let mut rpn = Vec::with_capacity(heads.len());
         for (c, r) in heads {
             rpn.push((host_map(c)?, host_map(r)?));
@@ -334,7 +354,7 @@ impl FasterRcnn {
                     None => {
                         let c = self.config.fpn_channels;
                         let t = Tensor::<4>::from_data(TensorData::new(roi_feats.clone(), [n, c, ROI_SIZE, ROI_SIZE]), &self.device);
-                        let (cls, reg) = self.net.roi_head.bbox_head.forward(t);
+                        let (cls, reg) = self.burn()?.bbox_head(t);
                         (to_vec(cls)?, to_vec(reg)?)
                     }
                 };
@@ -355,7 +375,7 @@ impl FasterRcnn {
                     let (cls, reg) = h.roi_head(&to_vec(feats)?, n);
                     return Ok((roi_feats, cls, reg));
                 }
-                let (cls, reg) = self.net.roi_head.bbox_head.forward(feats);
+                let (cls, reg) = self.burn()?.bbox_head(feats);
                 Ok((roi_feats, to_vec(cls)?, to_vec(reg)?))
             }
         }

@@ -1,7 +1,8 @@
-//! The Burn modules. Parameter paths are mmdet's state_dict keys: `backbone.layer3.22.conv2.weight`
+//! The Burn modules: what a checkpoint loads into, not what runs (both executors run the folded
+//! description built from them, [`super::folded::Folded`]). Parameter paths are mmdet's state_dict keys: `backbone.layer3.22.conv2.weight`
 //! is `backbone.layer3[22].conv2`, a bottleneck's `downsample.0` / `.1` (conv, BN) is a
 //! `Vec<Layer>` (empty when the block keeps its input), `neck.lateral_convs.0.conv` is a
-//! `Vec<ConvModule>`. BatchNorm runs on its running statistics (mmdet's `norm_eval`).
+//! `Vec<ConvModule>`. BatchNorm is folded with its running statistics (mmdet's `norm_eval`).
 
 use super::config::FasterRcnnConfig;
 use crate::layers::Layer;
@@ -9,8 +10,7 @@ use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::relu;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::Device;
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, bias: bool, device: &Device) -> Conv2d {
     Conv2dConfig::new([cin, cout], [k, k])
@@ -56,13 +56,6 @@ impl Bottleneck {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let out = relu(self.bn1.forward(self.conv1.forward(x.clone())));
-        let out = relu(self.bn2.forward(self.conv2.forward(out)));
-        let out = self.bn3.forward(self.conv3.forward(out));
-        let identity = self.downsample.iter().fold(x, |t, l| l.forward(t));
-        relu(out + identity)
-    }
 }
 
 /// `backbone`: ResNet (stem 7x7 stride 2 + BN + ReLU + 3x3 max-pool stride 2, four stages).
@@ -107,18 +100,6 @@ impl ResNet {
         })
     }
 
-    /// C2..C5 (strides 4, 8, 16, 32).
-    pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
-        let mut x = self.maxpool.forward(relu(self.bn1.forward(self.conv1.forward(x))));
-        let mut outs = Vec::with_capacity(4);
-        for stage in [&self.layer1, &self.layer2, &self.layer3, &self.layer4] {
-            for b in stage.iter() {
-                x = b.forward(x);
-            }
-            outs.push(x.clone());
-        }
-        outs
-    }
 }
 
 /// mmcv's `ConvModule` without norm or activation: its conv sits under `.conv`.
@@ -135,28 +116,6 @@ pub struct Fpn {
     pub fpn_convs: Vec<ConvModule>,
 }
 
-/// PyTorch's `interpolate(mode='nearest', size=(h, w))`: source index floor(dst * in / out).
-fn upsample_nearest(x: Tensor<4>, h: usize, w: usize) -> Tensor<4> {
-    let [_, _, hi, wi] = x.dims();
-    let device = x.device();
-    let idx = |n_out: usize, n_in: usize| {
-        let v: Vec<i64> = (0..n_out).map(|o| ((o * n_in) / n_out) as i64).collect();
-        Tensor::<1, Int>::from_data(TensorData::new(v, [n_out]), &device)
-    };
-    x.select(2, idx(h, hi)).select(3, idx(w, wi))
-}
-
-/// Every second row and column, from the first (`max_pool2d(x, 1, stride=2)`).
-fn subsample2(x: Tensor<4>) -> Tensor<4> {
-    let [_, _, h, w] = x.dims();
-    let device = x.device();
-    let idx = |n: usize| {
-        let v: Vec<i64> = (0..n.div_ceil(2)).map(|o| (2 * o) as i64).collect();
-        Tensor::<1, Int>::from_data(TensorData::new(v, [n.div_ceil(2)]), &device)
-    };
-    x.select(2, idx(h)).select(3, idx(w))
-}
-
 impl Fpn {
     fn new(cfg: &FasterRcnnConfig, device: &Device) -> Self {
         let c = cfg.fpn_channels;
@@ -166,19 +125,6 @@ impl Fpn {
         }
     }
 
-    /// P2..P6.
-    pub fn forward(&self, cs: Vec<Tensor<4>>) -> Vec<Tensor<4>> {
-        let mut lat: Vec<Tensor<4>> = self.lateral_convs.iter().zip(cs).map(|(l, c)| l.conv.forward(c)).collect();
-        for i in (1..lat.len()).rev() {
-            let [_, _, h, w] = lat[i - 1].dims();
-            let up = upsample_nearest(lat[i].clone(), h, w);
-            lat[i - 1] = lat[i - 1].clone() + up;
-        }
-        let mut outs: Vec<Tensor<4>> = self.fpn_convs.iter().zip(lat).map(|(f, l)| f.conv.forward(l)).collect();
-        let p6 = subsample2(outs[outs.len() - 1].clone());
-        outs.push(p6);
-        outs
-    }
 }
 
 /// `rpn_head`: a shared 3x3 conv + ReLU, then the objectness (sigmoid) and box-delta 1x1 convs.
@@ -200,16 +146,6 @@ impl RpnHead {
         }
     }
 
-    /// Per level: objectness logits [1, A, H, W] and deltas [1, 4A, H, W].
-    pub fn forward(&self, feats: &[Tensor<4>]) -> Vec<(Tensor<4>, Tensor<4>)> {
-        feats
-            .iter()
-            .map(|f| {
-                let h = relu(self.rpn_conv.forward(f.clone()));
-                (self.rpn_cls.forward(h.clone()), self.rpn_reg.forward(h))
-            })
-            .collect()
-    }
 }
 
 /// `roi_head.bbox_head`: Shared2FCBBoxHead (two FC + ReLU; class logits with background last,
@@ -219,18 +155,6 @@ pub struct BBoxHead {
     pub shared_fcs: Vec<Linear>,
     pub fc_cls: Linear,
     pub fc_reg: Linear,
-}
-
-impl BBoxHead {
-    /// RoI features [N, C, 7, 7] -> (logits [N, classes + 1], deltas [N, 4 classes]).
-    pub fn forward(&self, x: Tensor<4>) -> (Tensor<2>, Tensor<2>) {
-        let [n, c, h, w] = x.dims();
-        let mut x: Tensor<2> = x.reshape([n, c * h * w]);
-        for fc in &self.shared_fcs {
-            x = relu(fc.forward(x));
-        }
-        (self.fc_cls.forward(x.clone()), self.fc_reg.forward(x))
-    }
 }
 
 #[derive(Module, Debug)]
@@ -267,12 +191,5 @@ impl FasterRcnnNet {
                 },
             },
         })
-    }
-
-    /// P2..P6 of a normalised, padded image [1, 3, H, W].
-    pub fn features(&self, x: Tensor<4>) -> (Vec<Tensor<4>>, Vec<Tensor<4>>) {
-        let cs = self.backbone.forward(x);
-        let ps = self.neck.forward(cs.clone());
-        (cs, ps)
     }
 }

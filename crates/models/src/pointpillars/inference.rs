@@ -12,30 +12,31 @@
 
 use super::network::PointPillarsNet;
 use crate::engine::to_vec as host;
-use crate::fold::{bn_affine, fold_conv, fold_deconv, scale_out_channels, FoldedLayer};
+use crate::fold::{fold_conv, fold_deconv, FoldedLayer, FoldedLinear};
 use crate::layers::Layer;
 use crate::Error;
 use burn::module::Param;
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
 use burn::nn::Linear;
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
 
 fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
     Tensor::from_data(TensorData::new(values, shape), device)
 }
 
-fn layout_error(what: &str) -> Error {
-    Error::Config(format!("{what}: expected the mmdet3d layout (conv/deconv, BatchNorm, ReLU)"))
+/// `middle_encoder` (PointPillarsScatter): pillar features [V, C] to the canvas [1, C, ny, nx]
+/// at flat index y * nx + x.
+pub fn scatter(pfn_out: Tensor<2>, flat_index: Tensor<1, Int>, nx: usize, ny: usize) -> Tensor<4> {
+    let [_, c] = pfn_out.dims();
+    let device = pfn_out.device();
+    let canvas = Tensor::<2>::zeros([ny * nx, c], &device);
+    let canvas = canvas.select_assign(0, flat_index, pfn_out, IndexingUpdateOp::Add);
+    canvas.swap_dims(0, 1).reshape([1, c, ny, nx])
 }
 
-/// The PFN's linear layers with BatchNorm folded in: weight [Cin, Cout], bias [Cout], ReLU.
-#[derive(Debug, Clone)]
-pub struct FoldedLinear {
-    pub weight: Vec<f32>,
-    pub cin: usize,
-    pub cout: usize,
-    pub bias: Vec<f32>,
+fn layout_error(what: &str) -> Error {
+    Error::Config(format!("{what}: expected the mmdet3d layout (conv/deconv, BatchNorm, ReLU)"))
 }
 
 /// The head's three 1x1 convs stacked: rows cls, reg, dir; weight [rows, C], bias [rows].
@@ -65,11 +66,7 @@ impl Folded {
             if l.linear.bias.is_some() {
                 return Err(Error::Config(format!("voxel_encoder.pfn_layers.{i}: mmdet3d's PFN linear has no bias")));
             }
-            let (scale, shift) = bn_affine(&l.norm)?;
-            let [cin, cout] = l.linear.weight.dims();
-            let mut weight = host(l.linear.weight.val())?;
-            scale_out_channels(&mut weight, &[cin, cout], 1, &scale);
-            pfn.push(FoldedLinear { weight, cin, cout, bias: shift.iter().map(|&t| t as f32).collect() });
+            pfn.push(FoldedLinear::with_norm(&l.linear, &l.norm)?);
         }
 
         let mut blocks = Vec::new();
@@ -122,11 +119,7 @@ struct BurnConv(Conv2d);
 
 impl BurnConv {
     fn new(f: &FoldedLayer<Conv2d>, device: &Device) -> Self {
-        BurnConv(Conv2d {
-            weight: Param::from_tensor(tensor(f.weight.clone(), f.shape, device)),
-            bias: Some(Param::from_tensor(tensor(f.bias.clone(), [f.bias.len()], device))),
-            ..f.module.clone()
-        })
+        BurnConv(f.to_burn(device))
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
@@ -208,14 +201,7 @@ pub struct InferenceNet {
 
 impl InferenceNet {
     pub fn new(f: &Folded, device: &Device) -> Self {
-        let pfn = f
-            .pfn
-            .iter()
-            .map(|l| Linear {
-                weight: Param::from_tensor(tensor(l.weight.clone(), [l.cin, l.cout], device)),
-                bias: Some(Param::from_tensor(tensor(l.bias.clone(), [l.cout], device))),
-            })
-            .collect();
+        let pfn = f.pfn.iter().map(|l| l.to_burn(device)).collect();
         let blocks = f.blocks.iter().map(|b| b.iter().map(|c| BurnConv::new(c, device)).collect()).collect();
         let ups = f.ups.iter().map(|u| Upsample::new(u, device)).collect();
         let h = &f.head;

@@ -224,7 +224,7 @@ impl PointPillars {
     fn burn_intermediates(&self, plan: &InferenceNet, vox: &Voxels, nx: usize, ny: usize) -> Intermediates {
         let (pillars, flat) = self.pillar_inputs(vox);
         let pfn_out = plan.pfn(pillars);
-        let canvas = PointPillarsNet::scatter(pfn_out.clone(), flat, nx, ny);
+        let canvas = inference::scatter(pfn_out.clone(), flat, nx, ny);
         let backbone_out = plan.backbone(canvas.clone());
         let (chunks, h, w) = plan.neck_chunks(backbone_out.clone());
         let neck_out = Tensor::cat(chunks.clone(), 0);
@@ -249,7 +249,7 @@ impl PointPillars {
                 Tensor::<4>::zeros([1, self.config.pillar_channels(), ny, nx], &self.device)
             } else {
                 let (pillars, flat) = self.pillar_inputs(vox);
-                PointPillarsNet::scatter(plan.pfn(pillars), flat, nx, ny)
+                inference::scatter(plan.pfn(pillars), flat, nx, ny)
             };
             let (chunks, h, w) = plan.neck_chunks(plan.backbone(canvas));
             self.head_maps(head_output(plan.head(chunks, h, w)))
