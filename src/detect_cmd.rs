@@ -147,6 +147,8 @@ pub fn run(args: Args) -> Result<()> {
             "peak_every_10_frames": run.peak_every_10,
         },
         "device": if nets.on_gpu() { "gpu" } else { "cpu" },
+        // a GPU that failed at run time under --device auto: the rest of the run on the CPU
+        "networks_fell_back_to_cpu": nets.fell_back(),
         // calls of the GPU point kernels that their CPU twin answered (0 on a working GPU)
         "point_kernel_cpu_fallbacks": nets.ops.fallbacks(),
         "localizer": args.nets.nets.localizer.as_ref().map_or("geometric_baseline".to_string(), |p| format!("frustum_pointnet:{}", p.display())),

@@ -16,6 +16,40 @@ use rayon::prelude::*;
 
 mod winograd;
 
+/// Maps of earlier layers and frames, reused by dims: fresh pages (and their zeroing) cost about
+/// as much as a 1x1 conv on this kind of machine. Every conv of the engine writes only a map's
+/// interior, so a returned map's border is still zero. At most `keep` maps are kept, the oldest
+/// (maps of other sizes first) leaving first.
+#[derive(Debug)]
+pub struct MapPool {
+    maps: std::sync::Mutex<Vec<Padded>>,
+    keep: usize,
+}
+
+impl MapPool {
+    pub fn new(keep: usize) -> Self {
+        MapPool { maps: Default::default(), keep }
+    }
+
+    /// A map of these dims with a zero border (its interior: stale values, or zeros if new).
+    pub fn take(&self, h: usize, w: usize, c: usize) -> Padded {
+        let mut v = self.maps.lock().unwrap_or_else(|e| e.into_inner());
+        match v.iter().position(|m| (m.h, m.w, m.c) == (h, w, c)) {
+            Some(i) => v.remove(i),
+            None => Padded::zeros(h, w, c),
+        }
+    }
+
+    /// Give a map back for reuse.
+    pub fn put(&self, m: Padded) {
+        let mut v = self.maps.lock().unwrap_or_else(|e| e.into_inner());
+        v.push(m);
+        while v.len() > self.keep {
+            v.remove(0);
+        }
+    }
+}
+
 /// A channels-last map with a zero border: pixel (y, x) of the h x w map starts at
 /// ((y + 1) * (w + 2) + x + 1) * c. Two spare pixels at the end keep the last overlapping view
 /// of a stride-1 3x3 conv inside the buffer.

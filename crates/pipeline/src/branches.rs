@@ -5,7 +5,7 @@
 
 use crate::panics::with_quiet;
 use anyhow::Result;
-use geometry::{Box2d, Calib, Class, ImageSize};
+use geometry::{Box2d, Calib, Class, Det3d, ImageSize};
 use kitti::Object;
 use models::faster_rcnn::{Detection, ImageU8};
 use models::PointPillars;
@@ -27,11 +27,12 @@ pub fn lidar_input(points: &[[f32; 4]], calib: &Calib, size: ImageSize, range: &
 /// PointPillars' boxes of the frame at or above `thresholds`, as KITTI result lines.
 pub fn lidar_objects(pp: &PointPillars, input: &[[f32; 4]], thresholds: &[f64; 3], calib: &Calib, size: ImageSize) -> Result<Vec<Object>> {
     let dets = pp.detect(input).map_err(|e| with_quiet(e.into()))?;
-    Ok(dets
-        .iter()
-        .filter(|d| d.score >= thresholds[d.class.index()])
-        .map(|d| kitti::object_from_det3d(d, calib, size))
-        .collect())
+    Ok(lidar_kept(&dets, thresholds, calib, size))
+}
+
+/// Boxes at or above `thresholds` (Pedestrian, Cyclist, Car), as KITTI result lines.
+pub fn lidar_kept(dets: &[Det3d], thresholds: &[f64; 3], calib: &Calib, size: ImageSize) -> Vec<Object> {
+    dets.iter().filter(|d| d.score >= thresholds[d.class.index()]).map(|d| kitti::object_from_det3d(d, calib, size)).collect()
 }
 
 /// A 2D detection as a KITTI result line with the 3D fields set to the devkit's "none" values.

@@ -5,7 +5,7 @@
 //! networks run, `--resume`, the branches' files, and the summary's counts.
 
 use crate::batch::{remove_stale_temporaries, Batch};
-use crate::branches::{lidar_input, lidar_objects, read_rgb, rgb_objects};
+use crate::branches::{lidar_input, lidar_kept, read_rgb, rgb_objects};
 use crate::fuser::{BboxOut, BranchDets, Fuser, Preloaded};
 use crate::inputs::{det2d_of, lidar_frame};
 use crate::networks::Networks;
@@ -114,10 +114,18 @@ impl<'a> Detector<'a> {
     /// The RGB branch on the views' images, as one batch where the engine allows. A view whose
     /// image is missing or unreadable has no detections (as `hlcf rgb` writes no file for it
     /// and `hlcf fuse` then reads none); it is reported.
-    fn rgb(&self, images: &[Result<ImageU8>]) -> (Vec<Option<Vec<Object>>>, Vec<String>) {
+    fn rgb(&self, images: &[Result<ImageU8>]) -> Result<(Vec<Option<Vec<Object>>>, Vec<String>)> {
         let (mut views, mut errors) = (Vec::with_capacity(images.len()), Vec::new());
         let ok: Vec<&ImageU8> = images.iter().filter_map(|i| i.as_ref().ok()).collect();
-        let mut dets = self.nets.frcnn.detect_many(&ok).into_iter();
+        let mut results = self.nets.frcnn().detect_many(&ok);
+        // a GPU that fails at run time (not a bad input): under --device auto, both views again
+        // on the CPU
+        if let Some(Err(e)) = results.iter().find(|r| matches!(r, Err(models::Error::Backend(_)))) {
+            if self.nets.fall_back(&with_quiet(anyhow::anyhow!("Faster R-CNN: {e}")))? {
+                results = self.nets.frcnn().detect_many(&ok);
+            }
+        }
+        let mut dets = results.into_iter();
         for (img, folder) in images.iter().zip(self.views.folders()) {
             let d = match img {
                 Ok(_) => dets.next().expect("one result per image").map_err(|e| with_quiet(e.into())),
@@ -131,21 +139,32 @@ impl<'a> Detector<'a> {
                 }
             }
         }
-        (views, errors)
+        Ok((views, errors))
+    }
+
+    /// PointPillars' objects of a frame; a GPU failing at run time under --device auto moves the
+    /// networks to the CPU and runs it there.
+    fn lidar(&self, pre: &Preloaded) -> Result<Vec<Object>> {
+        let input = lidar_input(&pre.points, &pre.calib, pre.left_size, &self.nets.range);
+        let dets = match self.nets.pp().detect(&input) {
+            Ok(d) => d,
+            Err(e @ models::Error::Backend(_)) if self.nets.fall_back(&with_quiet(anyhow::anyhow!("PointPillars: {e}")))? => {
+                self.nets.pp().detect(&input).map_err(|e| with_quiet(e.into()))?
+            }
+            Err(e) => return Err(with_quiet(e.into())),
+        };
+        let objects = lidar_kept(&dets, &self.nets.lidar_thresholds, &pre.calib, pre.left_size);
+        Ok(objects.iter().map(Object::as_written).collect())
     }
 
     /// The branches and the fusion on a frame already read.
     pub fn frame_read(&self, id: &str, read: FrameRead, times: &mut Timings) -> Result<FrameOut> {
         let FrameRead { pre, images } = read;
         let t = Instant::now();
-        let input = lidar_input(&pre.points, &pre.calib, pre.left_size, &self.nets.range);
-        let lidar: Vec<Object> = lidar_objects(&self.nets.pp, &input, &self.nets.lidar_thresholds, &pre.calib, pre.left_size)?
-            .iter()
-            .map(Object::as_written)
-            .collect();
+        let lidar = self.lidar(&pre)?;
         times.add("lidar", t);
         let t = Instant::now();
-        let (views, view_errors) = self.rgb(&images);
+        let (views, view_errors) = self.rgb(&images)?;
         times.add(if self.views == Views::Both { "rgb_both_views" } else { "rgb_left_view" }, t);
         let t = Instant::now();
         let (fused, report) = self.fuser.fuse_frame(id, Some(&pre), |calib| {

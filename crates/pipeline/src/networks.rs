@@ -70,18 +70,32 @@ impl NetSettings {
     }
 }
 
+/// What the networks need to load again on the CPU: kept under `--device auto` on a GPU, so
+/// that a GPU failing at run time moves the rest of the run to the CPU engine (as `hlcf lidar`
+/// and `hlcf rgb` do).
+struct CpuTwin {
+    pp_config: models::PointPillarsConfig,
+    pp_bytes: Vec<u8>,
+    rgb_config: models::faster_rcnn::FasterRcnnConfig,
+    rgb_bytes: Vec<u8>,
+    rgb_what: String,
+}
+
 /// Everything loaded once: the device, the networks, the point ops and the localizer.
 pub struct Networks {
     pub device: burn::tensor::Device,
-    pub pp: models::PointPillars,
+    pp: models::PointPillars,
     /// PointPillars' point cloud range (its input crop).
     pub range: [f32; 6],
     pub lidar_thresholds: [f64; 3],
-    pub frcnn: FasterRcnn,
+    frcnn: FasterRcnn,
     /// Our class of each Faster R-CNN label.
     pub classes: Vec<Class>,
     pub ops: Box<dyn point_ops::PointOps>,
     pub loc: Box<dyn Localizer>,
+    cpu_twin: Option<CpuTwin>,
+    /// The networks on the CPU once the GPU failed (see [`CpuTwin`]).
+    on_cpu: std::cell::OnceCell<(models::PointPillars, FasterRcnn)>,
 }
 
 impl Networks {
@@ -95,7 +109,9 @@ impl Networks {
         let range = pp_config.point_cloud_range;
         let pp_model = weights_convert::Model::PointPillarsKitti3Class;
         let (pp_bytes, pp_what) = net_weights(source, a.lidar_weights.as_deref(), "--lidar-weights", pp_model, a.lidar_keys.as_deref())?;
-        let pp = models::PointPillars::load_bytes(pp_config, pp_bytes, &device)
+        let keep = device::falls_back(&device, choice);
+        let pp_kept = keep.then(|| pp_bytes.clone());
+        let pp = models::PointPillars::load_bytes(pp_config.clone(), pp_bytes, &device)
             .map_err(|e| with_quiet(e.into()))
             .with_context(|| format!("loading {pp_what}"))?;
         if let Some(why) = pp.engine_fallback() {
@@ -105,7 +121,9 @@ impl Networks {
         let classes = classes_of(&rgb_config)?;
         let (rgb_bytes, rgb_what) =
             net_weights(source, a.rgb_weights.as_deref(), "--rgb-weights", contract_of(&rgb_config), a.rgb_keys.as_deref())?;
-        let frcnn = FasterRcnn::load_bytes(rgb_config, rgb_bytes, &rgb_what, &device).map_err(|e| with_quiet(e.into()))?;
+        let rgb_kept = keep.then(|| rgb_bytes.clone());
+        let frcnn = FasterRcnn::load_bytes(rgb_config.clone(), rgb_bytes, &rgb_what, &device)
+            .map_err(|e| with_quiet(e.into()))?;
         let ops = device::point_ops_on(gpu.as_ref());
         let loc: Box<dyn Localizer> = match (source, &a.localizer) {
             (WeightSource::Files, Some(p)) => Box::new(frustum_localizer(p, gpu.as_ref(), choice)?),
@@ -119,11 +137,89 @@ impl Networks {
             }
         };
         eprintln!("networks on {}", if device::is_gpu(&device) { "the GPU (wgpu)" } else { "the CPU" });
-        Ok(Networks { device, pp, range, lidar_thresholds, frcnn, classes, ops, loc })
+        let cpu_twin = match (pp_kept, rgb_kept) {
+            (Some(pp_bytes), Some(rgb_bytes)) => Some(CpuTwin { pp_config, pp_bytes, rgb_config, rgb_bytes, rgb_what }),
+            _ => None,
+        };
+        Ok(Networks { device, pp, range, lidar_thresholds, frcnn, classes, ops, loc, cpu_twin, on_cpu: Default::default() })
+    }
+
+    /// PointPillars: on the device, or on the CPU after a fallback.
+    pub fn pp(&self) -> &models::PointPillars {
+        self.on_cpu.get().map_or(&self.pp, |n| &n.0)
+    }
+
+    /// Faster R-CNN: on the device, or on the CPU after a fallback.
+    pub fn frcnn(&self) -> &FasterRcnn {
+        self.on_cpu.get().map_or(&self.frcnn, |n| &n.1)
+    }
+
+    /// Whether a GPU failure moved the networks to the CPU.
+    pub fn fell_back(&self) -> bool {
+        self.on_cpu.get().is_some()
+    }
+
+    /// After a network failed with `e`: under `--device auto` on a GPU, a one-line notice and
+    /// the networks on the CPU for the rest of the run (`true`: run the stage again); else
+    /// `false` (the frame fails with `e`).
+    pub fn fall_back(&self, e: &anyhow::Error) -> Result<bool> {
+        let Some(t) = &self.cpu_twin else { return Ok(false) };
+        if self.fell_back() {
+            return Ok(false);
+        }
+        eprintln!("notice: {}; the networks continue on the CPU", crate::panics::one_line(e));
+        let flex = burn::tensor::Device::flex();
+        let pp = models::PointPillars::load_bytes(t.pp_config.clone(), t.pp_bytes.clone(), &flex)?;
+        let frcnn = FasterRcnn::load_bytes(t.rgb_config.clone(), t.rgb_bytes.clone(), &t.rgb_what, &flex)?;
+        let _ = self.on_cpu.set((pp, frcnn));
+        Ok(true)
     }
 
     /// Whether the networks run on a GPU.
     pub fn on_gpu(&self) -> bool {
         device::is_gpu(&self.device)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    /// The fallback's mechanism on the CPU (a real GPU failure needs a hardware GPU under
+    /// `--device auto`): without a CPU twin it declines (the frame fails); with one, both
+    /// networks move to the CPU once and detect what the first copies did.
+    #[test]
+    fn a_fallback_moves_both_networks_to_the_cpu_once() {
+        let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures");
+        let s = NetSettings {
+            lidar_weights: Some(fx.join("pointpillars/tiny.pth")),
+            lidar_model_config: Some(fx.join("pointpillars/tiny_config.json")),
+            lidar_keys: Some(fx.join("pointpillars/tiny_keys.tsv")),
+            rgb_weights: Some(fx.join("faster_rcnn/tiny.pth")),
+            rgb_model_config: Some(fx.join("faster_rcnn/tiny_config.json")),
+            rgb_keys: Some(fx.join("faster_rcnn/tiny_keys.tsv")),
+            ..NetSettings::default()
+        };
+        let mut nets = Networks::load(&s, DeviceChoice::Cpu, WeightSource::Files).unwrap();
+        assert!(nets.cpu_twin.is_none(), "the CPU keeps no twin");
+        assert!(!nets.fall_back(&anyhow::anyhow!("a frame's error")).unwrap());
+        assert!(!nets.fell_back());
+
+        let pp_model = weights_convert::Model::PointPillarsKitti3Class;
+        let (pp_bytes, _) = net_weights(WeightSource::Files, s.lidar_weights.as_deref(), "", pp_model, s.lidar_keys.as_deref()).unwrap();
+        let rgb_config = faster_rcnn_config(s.rgb_model_config.as_deref()).unwrap();
+        let (rgb_bytes, rgb_what) =
+            net_weights(WeightSource::Files, s.rgb_weights.as_deref(), "", contract_of(&rgb_config), s.rgb_keys.as_deref()).unwrap();
+        let pp_config = pointpillars_config(s.lidar_model_config.as_deref()).unwrap();
+        nets.cpu_twin = Some(CpuTwin { pp_config, pp_bytes, rgb_config, rgb_bytes, rgb_what });
+        let points: Vec<[f32; 4]> = (0..400).map(|i| [5.0 + (i % 20) as f32, -4.0 + (i / 20) as f32 * 0.4, -1.0, 0.3]).collect();
+        let before = nets.pp().detect(&points).unwrap();
+        assert!(nets.fall_back(&anyhow::anyhow!("device lost")).unwrap());
+        assert!(nets.fell_back());
+        assert!(!std::ptr::eq(nets.pp(), &nets.pp), "PointPillars is the CPU copy now");
+        assert!(!std::ptr::eq(nets.frcnn(), &nets.frcnn), "Faster R-CNN is the CPU copy now");
+        assert_eq!(nets.pp().detect(&points).unwrap(), before);
+        assert!(!nets.fall_back(&anyhow::anyhow!("again")).unwrap(), "once: a second failure fails its frame");
     }
 }

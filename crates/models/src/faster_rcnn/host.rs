@@ -4,7 +4,7 @@
 
 use super::folded::{Folded, FoldedBottleneck};
 use super::HostMap;
-use crate::cpu_engine::{add_upsampled, linear, max_pool_3x3_s2, subsample2, ConvAlgorithm, Epilogue, HostConv, Padded};
+use crate::cpu_engine::{add_upsampled, linear, max_pool_3x3_s2, subsample2, ConvAlgorithm, Epilogue, HostConv, MapPool, Padded};
 use crate::fold::{FoldedLayer, FoldedLinear};
 use crate::Error;
 use burn::nn::conv::Conv2d;
@@ -54,32 +54,9 @@ impl HostBottleneck {
     }
 }
 
-/// Maps of earlier layers and frames, reused by dims: fresh pages (and their zeroing) cost
-/// about as much as a 1x1 conv on this kind of machine. Every producer writes only a map's
-/// interior, so a returned map's border is still zero.
-#[derive(Debug, Default)]
-struct MapPool(std::sync::Mutex<Vec<Padded>>);
-
-/// Maps kept (a bottleneck holds four at once; a frame's largest maps are layer1's).
+/// Maps kept per image in flight (a bottleneck holds four at once; a frame's largest maps are
+/// layer1's).
 const POOL_MAPS: usize = 12;
-
-impl MapPool {
-    fn take(&self, h: usize, w: usize, c: usize) -> Padded {
-        let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
-        match v.iter().position(|m| (m.h, m.w, m.c) == (h, w, c)) {
-            Some(i) => v.swap_remove(i),
-            None => Padded::zeros(h, w, c),
-        }
-    }
-
-    fn put(&self, m: Padded) {
-        let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
-        v.push(m);
-        if v.len() > POOL_MAPS {
-            v.remove(0);
-        }
-    }
-}
 
 /// The network on the host engine (weights folded once, at load).
 #[derive(Debug)]
@@ -143,7 +120,7 @@ impl HostFasterRcnn {
     /// C2..C5 (kept only with `keep_backbone`), P2..P6 and the RPN's outputs, channels-first.
     #[allow(clippy::type_complexity)]
     pub fn stage_one(&self, input: &[f32], (ph, pw): (usize, usize), keep_backbone: bool) -> (Vec<HostMap>, Vec<HostMap>, Vec<(HostMap, HostMap)>) {
-        let own_pool = self.pools.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
+        let own_pool = self.pools.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_else(|| MapPool::new(POOL_MAPS));
         let pool = &own_pool;
         let x = Padded::from_chw(input, 3, ph, pw);
         let stem = conv_on(&self.stem, &x, Epilogue::Relu, pool);

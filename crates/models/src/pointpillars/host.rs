@@ -6,7 +6,7 @@ use super::inference::Folded;
 use crate::fold::FoldedLayer;
 use super::postprocess::HeadMaps;
 use super::voxel::Voxels;
-use crate::cpu_engine::{matmul, Epilogue, HostConv, HostUp, View};
+use crate::cpu_engine::{matmul, Epilogue, HostConv, HostUp, MapPool, View};
 pub use crate::cpu_engine::Padded;
 use burn::nn::conv::Conv2d;
 use burn::nn::PaddingConfig2d;
@@ -46,7 +46,7 @@ pub struct HostIntermediates {
 
 /// The largest buffers, kept between frames: fresh pages (or calloc's memset) of these cost
 /// about as much as a conv layer's arithmetic on this kind of machine.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct Scratch {
     /// Zero everywhere between frames (the pillars written are cleared after use).
     canvas: Vec<f32>,
@@ -55,20 +55,15 @@ struct Scratch {
     /// The neck's products before the pixel shuffle (overwritten).
     up: Vec<f32>,
     /// Backbone maps of earlier frames (zero borders, stale interiors), reused by dims.
-    maps: Vec<Padded>,
+    maps: MapPool,
 }
 
 /// Backbone maps kept between frames (one frame leaves about six).
 const MAPS_KEPT: usize = 8;
 
-impl Scratch {
-    /// A map with a zero border (the engine's convs keep their borders zero, so a returned map
-    /// needs no clearing; its interior is overwritten by the conv that takes it).
-    fn map(&mut self, h: usize, w: usize, c: usize) -> Padded {
-        match self.maps.iter().position(|m| (m.h, m.w, m.c) == (h, w, c)) {
-            Some(i) => self.maps.remove(i),
-            None => Padded::zeros(h, w, c),
-        }
+impl Default for Scratch {
+    fn default() -> Self {
+        Scratch { canvas: Vec::new(), neck: Vec::new(), up: Vec::new(), maps: MapPool::new(MAPS_KEPT) }
     }
 }
 
@@ -178,11 +173,11 @@ impl HostNet {
         for b in &self.blocks {
             let input = backbone_out.last().unwrap_or(&canvas);
             let (h, w) = b[0].out_size(input);
-            let mut x = b[0].forward(input, scratch.map(h, w, b[0].cout), Epilogue::Relu);
+            let mut x = b[0].forward(input, scratch.maps.take(h, w, b[0].cout), Epilogue::Relu);
             for conv in &b[1..] {
                 let (h, w) = conv.out_size(&x);
-                let y = conv.forward(&x, scratch.map(h, w, conv.cout), Epilogue::Relu);
-                scratch.maps.push(std::mem::replace(&mut x, y));
+                let y = conv.forward(&x, scratch.maps.take(h, w, conv.cout), Epilogue::Relu);
+                scratch.maps.put(std::mem::replace(&mut x, y));
             }
             backbone_out.push(x);
         }
@@ -215,11 +210,9 @@ impl HostNet {
                     head: head.clone(),
                 })
             }
-            None => scratch.maps.extend(backbone_out),
+            None => backbone_out.into_iter().for_each(|m| scratch.maps.put(m)),
         }
         scratch.neck = neck;
-        let extra = scratch.maps.len().saturating_sub(MAPS_KEPT);
-        scratch.maps.drain(..extra); // the oldest: maps of other sizes go first
         *self.scratch.lock().unwrap_or_else(|e| e.into_inner()) = scratch;
         head
     }
