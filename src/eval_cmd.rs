@@ -46,6 +46,14 @@ pub struct Args {
     /// of the val split).
     #[arg(long, requires = "bench")]
     bench_frames: Option<usize>,
+    /// Draw the precision-recall curves into DIR: one PNG per class and metric (2D, BEV, 3D;
+    /// the official overlaps), easy / moderate / hard on one figure with their AP in the legend.
+    #[arg(long, value_name = "DIR")]
+    plot: Option<PathBuf>,
+    /// Further prediction folders to draw beside --pred on the same axes (one PNG per class,
+    /// metric and difficulty, one curve per set) and to tabulate; needs --plot.
+    #[arg(long, num_args = 1.., value_name = "PRED", requires = "plot")]
+    compare: Vec<PathBuf>,
 }
 
 fn parse_classes(names: &[String]) -> Result<Vec<geometry::Class>> {
@@ -117,6 +125,9 @@ pub fn run(args: Args) -> Result<()> {
         kitti::write_atomic(path, text.as_bytes())?;
         eprintln!("wrote {} rows to {}", records.len(), path.display());
     }
+    if let Some(dir) = &args.plot {
+        plot(&args, dir, &rows, &opts)?;
+    }
     if let Some(path) = &args.expect {
         let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
         let expected = eval::parse_expected_tsv(&text, path)?;
@@ -127,6 +138,37 @@ pub fn run(args: Args) -> Result<()> {
             Err(msg) => bail!("does not match {}:\n{msg}", path.display()),
         }
     }
+    Ok(())
+}
+
+/// A prediction folder's name on the pictures: its last path component.
+fn set_name(p: &Path) -> String {
+    p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
+}
+
+/// `--plot DIR` (and `--compare`): the pictures, written atomically; the compared sets' tables.
+fn plot(args: &Args, dir: &Path, rows: &[eval::ApRow], opts: &EvalOptions) -> Result<()> {
+    let mut inputs: Vec<&Path> = vec![args.gt.as_path(), args.pred.as_path()];
+    inputs.extend(args.compare.iter().map(PathBuf::as_path));
+    inputs.extend(args.split.as_deref());
+    kitti::guard_output_dir(dir, None, &inputs).context("--plot")?;
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut pictures = eval::plot::difficulty_plots(rows, &set_name(&args.pred)).map_err(anyhow::Error::msg)?;
+    if !args.compare.is_empty() {
+        let mut sets = vec![(set_name(&args.pred), rows.to_vec())];
+        for p in &args.compare {
+            let (frames, _) = eval::load_frames_and_missing(&args.gt, p, args.split.as_deref(), args.no_score)?;
+            let r = eval::evaluate(&frames, opts);
+            println!("== {} ==", p.display());
+            print!("{}", eval::format_table(&r));
+            sets.push((set_name(p), r));
+        }
+        pictures.extend(eval::plot::compare_plots(&sets).map_err(anyhow::Error::msg)?.into_iter().map(|(s, png)| (format!("compare_{s}"), png)));
+    }
+    for (stem, png) in &pictures {
+        kitti::write_atomic(&dir.join(format!("{stem}.png")), png)?;
+    }
+    eprintln!("wrote {} pictures to {}", pictures.len(), dir.display());
     Ok(())
 }
 

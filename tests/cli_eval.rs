@@ -117,3 +117,64 @@ fn json_is_never_written_into_the_inputs() {
     let text = std::fs::read_to_string(&ok).unwrap();
     assert!(text.contains("\"class\": \"Car\"") && text.contains("ap_r40"), "{text}");
 }
+
+/// `--plot DIR` on the 1500 DEV frames (the shipped frame without ../shared): a 640x480 PNG per
+/// class and metric of the table (2D, BEV, 3D), drawn (not blank), and the AP its legend shows is
+/// the --json row's (the same curve); `--compare` adds one picture per difficulty with both sets.
+#[test]
+fn plot_draws_the_curves_of_the_table() {
+    let (gt, pred, other, split, _tmp) = match testdata::shared("data") {
+        Some(d) => (
+            d.join("kitti_val_dev/training/label_2"),
+            d.join("detections_dev/hxb_car_3d"),
+            d.join("detections_dev/pointgnn_car_3d"),
+            Some(d.join("kitti_val_dev/ImageSets/dev.txt")),
+            None,
+        ),
+        None => {
+            let s = setup(&["000001", "000002", "000003", "000004"]);
+            let (g, p) = (s.root.join("gt"), s.root.join("pred"));
+            (g, p.clone(), p, Some(s.root.join("split.txt")), Some(s))
+        }
+    };
+    let out = tempfile::tempdir().unwrap();
+    let (plots, json) = (out.path().join("plots"), out.path().join("ap.json"));
+    let mut a: Vec<String> = vec!["eval".into(), "--gt".into(), gt.display().to_string(), "--pred".into(), pred.display().to_string()];
+    if let Some(s) = &split {
+        a.extend(["--split".into(), s.display().to_string()]);
+    }
+    a.extend(["--json".into(), json.display().to_string(), "--plot".into(), plots.display().to_string()]);
+    a.extend(["--compare".into(), other.display().to_string()]);
+    let o = Command::new(env!("CARGO_BIN_EXE_hlcf")).args(&a).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let strict: Vec<&serde_json::Value> = rows.iter().filter(|r| r["overlap"] == "strict" && r["metric"] != "aos").collect();
+    assert!(!strict.is_empty());
+    let title = |m: &str| match m {
+        "bbox" => "2d",
+        "bev" => "bev",
+        _ => "3d",
+    };
+    for r in &strict {
+        let stem = format!("{}_{}", r["class"].as_str().unwrap().to_lowercase(), title(r["metric"].as_str().unwrap()));
+        for name in [stem.clone(), format!("compare_{stem}_{}", r["difficulty"].as_str().unwrap())] {
+            let p = plots.join(format!("{name}.png"));
+            let img = image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).to_rgb8();
+            assert_eq!(img.dimensions(), (640, 480), "{}", p.display());
+            let colours: std::collections::BTreeSet<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+            assert!(colours.len() > 20, "{}: {} colours, nothing drawn", p.display(), colours.len());
+        }
+    }
+    // the legend's AP is computed from the curve the picture draws: the library's rows, the same
+    // numbers as --json (4 decimals there, 2 in the legend)
+    let frames = kitti::eval::load_frames(&gt, &pred, split.as_deref(), false).unwrap();
+    for row in kitti::eval::evaluate(&frames, &kitti::eval::EvalOptions::default()) {
+        let from_curve: f64 = row.curve[1..].iter().sum::<f64>() / 40.0 * 100.0;
+        assert!((from_curve - row.ap_r40).abs() < 1e-9, "{row:?}");
+        let rec = row.record();
+        let j = rows.iter().find(|r| r["class"] == rec.class && r["metric"] == serde_json::json!(rec.metric) && r["difficulty"] == serde_json::json!(rec.difficulty) && r["overlap"] == serde_json::json!(rec.overlap));
+        if let Some(j) = j {
+            assert!((j["ap_r40"].as_f64().unwrap() - row.ap_r40).abs() <= 5e-5, "{j} vs {}", row.ap_r40);
+        }
+    }
+}

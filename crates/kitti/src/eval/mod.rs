@@ -43,6 +43,7 @@
 
 mod fast;
 pub mod overlap;
+pub mod plot;
 mod reference;
 mod report;
 
