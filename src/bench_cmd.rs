@@ -85,12 +85,15 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         None => "checkpoints".to_string(),
     };
     let rows = print_table(&times, fps);
+    if nets.fell_back() {
+        println!("note: the GPU failed during the run; the frames after it ran on the CPU (the table mixes both)");
+    }
     if missing_views > 0 {
         println!("note: {missing_views} views had no image (their Faster R-CNN time is not in the table)");
     }
     if let Some(j) = &args.json {
         let v =
-            json!({ "device": device, "weights": weights, "frames": args.frames, "frames_per_s": fps, "stages": rows, "views_without_image": missing_views });
+            json!({ "device": device, "networks_fell_back_to_cpu": nets.fell_back(), "weights": weights, "frames": args.frames, "frames_per_s": fps, "stages": rows, "views_without_image": missing_views });
         kitti::write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
     }
     Ok(())

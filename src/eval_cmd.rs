@@ -87,19 +87,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     // Most frames without a result file: most likely the wrong folder, not a detector that saw
     // nothing.
-    if 2 * missing.len() > frames.len() {
-        let msg = format!(
-            "{} of {} frames have no result file in {} (e.g. {}); they count as frames without detections",
-            missing.len(),
-            frames.len(),
-            args.pred.display(),
-            args.pred.join(format!("{}.txt", missing[0])).display()
-        );
-        if args.strict {
-            bail!("{msg} (--strict)");
-        }
-        eprintln!("warning: {msg}");
-    }
+    check_missing(&args.pred, frames.len(), &missing, args.strict)?;
     let n_det: usize = frames.iter().map(|f| f.det.len()).sum();
     let n_gt: usize = frames.iter().map(|f| f.gt.len()).sum();
     eprintln!("{} frames, {n_gt} ground-truth objects, {n_det} detections (read in {load_s:.3} s)", frames.len());
@@ -141,9 +129,31 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// A prediction folder's name on the pictures: its last path component.
-fn set_name(p: &Path) -> String {
-    p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
+/// A prediction folder's name on the pictures: its last path component, or its whole path where
+/// another set's last component is the same.
+fn set_names(paths: &[&Path]) -> Vec<String> {
+    let last = |p: &Path| p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned());
+    paths
+        .iter()
+        .map(|p| if paths.iter().filter(|q| last(q) == last(p)).count() > 1 { p.display().to_string() } else { last(p) })
+        .collect()
+}
+
+/// The warning (or, with --strict, the error) for a prediction folder without most frames.
+fn check_missing(pred: &Path, frames: usize, missing: &[String], strict: bool) -> Result<()> {
+    if 2 * missing.len() > frames {
+        let msg = format!(
+            "{} of {frames} frames have no result file in {} (e.g. {}); they count as frames without detections",
+            missing.len(),
+            pred.display(),
+            pred.join(format!("{}.txt", missing[0])).display()
+        );
+        if strict {
+            bail!("{msg} (--strict)");
+        }
+        eprintln!("warning: {msg}");
+    }
+    Ok(())
 }
 
 /// `--plot DIR` (and `--compare`): the pictures, written atomically; the compared sets' tables.
@@ -153,15 +163,19 @@ fn plot(args: &Args, dir: &Path, rows: &[eval::ApRow], opts: &EvalOptions) -> Re
     inputs.extend(args.split.as_deref());
     kitti::guard_output_dir(dir, None, &inputs).context("--plot")?;
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let mut pictures = eval::plot::difficulty_plots(rows, &set_name(&args.pred)).map_err(anyhow::Error::msg)?;
+    let mut paths = vec![args.pred.as_path()];
+    paths.extend(args.compare.iter().map(PathBuf::as_path));
+    let names = set_names(&paths);
+    let mut pictures = eval::plot::difficulty_plots(rows, &names[0]).map_err(anyhow::Error::msg)?;
     if !args.compare.is_empty() {
-        let mut sets = vec![(set_name(&args.pred), rows.to_vec())];
-        for p in &args.compare {
-            let (frames, _) = eval::load_frames_and_missing(&args.gt, p, args.split.as_deref(), args.no_score)?;
+        let mut sets = vec![(names[0].clone(), rows.to_vec())];
+        for (p, name) in args.compare.iter().zip(&names[1..]) {
+            let (frames, missing) = eval::load_frames_and_missing(&args.gt, p, args.split.as_deref(), args.no_score)?;
+            check_missing(p, frames.len(), &missing, args.strict)?;
             let r = eval::evaluate(&frames, opts);
             println!("== {} ==", p.display());
             print!("{}", eval::format_table(&r));
-            sets.push((set_name(p), r));
+            sets.push((name.clone(), r));
         }
         pictures.extend(eval::plot::compare_plots(&sets).map_err(anyhow::Error::msg)?.into_iter().map(|(s, png)| (format!("compare_{s}"), png)));
     }

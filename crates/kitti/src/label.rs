@@ -104,6 +104,28 @@ const TRUNCATED_DECIMALS: usize = 2;
 const GEOMETRY_DECIMALS: usize = 4;
 
 impl Object {
+    /// The first field that is not finite (a result file's reader refuses it), if any.
+    pub fn non_finite_field(&self) -> Option<&'static str> {
+        let b = &self.bbox;
+        let fields = [
+            ("truncated", self.truncated),
+            ("alpha", self.alpha),
+            ("bbox", b.x1),
+            ("bbox", b.y1),
+            ("bbox", b.x2),
+            ("bbox", b.y2),
+            ("dimensions", self.hwl[0]),
+            ("dimensions", self.hwl[1]),
+            ("dimensions", self.hwl[2]),
+            ("location", self.loc[0]),
+            ("location", self.loc[1]),
+            ("location", self.loc[2]),
+            ("rotation_y", self.ry),
+            ("score", self.score.unwrap_or(0.0)),
+        ];
+        fields.into_iter().find(|(_, v)| !v.is_finite()).map(|(n, _)| n)
+    }
+
     /// The object as a reader of its result file sees it: every field at the precision that
     /// [`format_objects`] writes (the score, written in full, unchanged). Lets a pipeline hand
     /// its detections on in memory and still give exactly what a run through files gives.

@@ -55,6 +55,18 @@ impl Views {
     }
 }
 
+/// A branch's objects as its result file holds them ([`Object::as_written`]); a non-finite value
+/// fails the frame, as a reader of that file would refuse it.
+fn written(objects: &[Object], branch: &str) -> Result<Vec<Object>> {
+    objects
+        .iter()
+        .map(|o| match o.non_finite_field() {
+            Some(f) => Err(anyhow::anyhow!("{branch}: a {} detection with a non-finite {f}", o.kind)),
+            None => Ok(o.as_written()),
+        })
+        .collect()
+}
+
 /// One frame's inputs, read (and the images decoded) ahead of the networks.
 pub struct FrameRead {
     pub pre: Preloaded,
@@ -86,21 +98,25 @@ pub struct Detector<'a> {
     pub root: &'a KittiRoot,
     pub nets: &'a Networks,
     pub views: Views,
-    fuser: Fuser<'a>,
+    cfg: &'a FusionConfig,
 }
 
 impl<'a> Detector<'a> {
     pub fn new(root: &'a KittiRoot, cfg: &'a FusionConfig, nets: &'a Networks, views: Views) -> Self {
-        let fuser = Fuser {
-            root,
-            cfg,
+        Detector { root, nets, views, cfg }
+    }
+
+    /// The fusion with the networks' current localizer (the CPU's after a fallback).
+    fn fuser(&self) -> Fuser<'_> {
+        Fuser {
+            root: self.root,
+            cfg: self.cfg,
             model: None,
-            ops: nets.ops.as_ref(),
-            loc: nets.loc.as_ref(),
+            ops: self.nets.ops.as_ref(),
+            loc: self.nets.loc(),
             bbox: BboxOut::Input,
-            right_input: views == Views::Both,
-        };
-        Detector { root, nets, views, fuser }
+            right_input: self.views == Views::Both,
+        }
     }
 
     /// Frame `id` read and run.
@@ -132,7 +148,7 @@ impl<'a> Detector<'a> {
                 Err(e) => Err(anyhow::anyhow!("{e:#}")),
             };
             match d {
-                Ok(d) => views.push(Some(rgb_objects(&d, &self.nets.classes).iter().map(Object::as_written).collect())),
+                Ok(d) => views.push(Some(written(&rgb_objects(&d, &self.nets.classes), &format!("Faster R-CNN on {folder}"))?)),
                 Err(e) => {
                     errors.push(format!("{folder}: {e:#}"));
                     views.push(None);
@@ -153,8 +169,7 @@ impl<'a> Detector<'a> {
             }
             Err(e) => return Err(with_quiet(e.into())),
         };
-        let objects = lidar_kept(&dets, &self.nets.lidar_thresholds, &pre.calib, pre.left_size);
-        Ok(objects.iter().map(Object::as_written).collect())
+        written(&lidar_kept(&dets, &self.nets.lidar_thresholds, &pre.calib, pre.left_size), "PointPillars")
     }
 
     /// The branches and the fusion on a frame already read.
@@ -167,7 +182,7 @@ impl<'a> Detector<'a> {
         let (views, view_errors) = self.rgb(&images)?;
         times.add(if self.views == Views::Both { "rgb_both_views" } else { "rgb_left_view" }, t);
         let t = Instant::now();
-        let (fused, report) = self.fuser.fuse_frame(id, Some(&pre), |calib| {
+        let (fused, report) = self.fuser().fuse_frame(id, Some(&pre), |calib| {
             let view = |k: usize| views.get(k).and_then(|v| v.as_deref()).map(det2d_of);
             Ok(BranchDets { lidar: lidar_frame(lidar.clone(), calib, false), left: view(0), right: view(1) })
         })?;
@@ -235,6 +250,10 @@ impl DetectOutputs<'_> {
                         let _ = std::fs::remove_file(&p);
                     }
                 }
+            }
+            // a view this run does not see has no file (an earlier run's must not pass for one)
+            for b in Views::Both.folders().iter().filter(|b| !views.folders().contains(b)) {
+                let _ = std::fs::remove_file(self.branch_dir(b).join(format!("{id}.txt")));
             }
         }
         let t = Instant::now();
@@ -308,5 +327,34 @@ fn one_frame(det: &Detector<'_>, id: &str, read: Result<FrameRead>, outs: &Detec
     if run.done % 10 == 0 {
         run.rss_every_10.push(retained_mb());
         run.peak_every_10.push(peak_mb());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A detection that its result file could not hold (a non-finite value: an exploding decode,
+    /// garbage from a GPU) fails its frame, naming the branch and the field, as reading the file
+    /// back would; finite ones pass at the file's precision.
+    #[test]
+    fn a_non_finite_detection_fails_the_frame() {
+        let o = Object {
+            kind: "Car".into(),
+            truncated: 0.0,
+            occluded: 0,
+            alpha: 0.123456,
+            bbox: geometry::Box2d::new(1.0, 2.0, 30.0, 40.0),
+            hwl: [1.5, 1.6, 3.9],
+            loc: [1.0, 1.5, 20.0],
+            ry: 0.1,
+            score: Some(0.9),
+        };
+        let ok = written(std::slice::from_ref(&o), "PointPillars").unwrap();
+        assert_eq!(ok[0].alpha, 0.1235);
+        let mut bad = o.clone();
+        bad.hwl[2] = f64::INFINITY;
+        let e = written(&[o, bad], "PointPillars").unwrap_err().to_string();
+        assert!(e.contains("PointPillars") && e.contains("dimensions"), "{e}");
     }
 }

@@ -79,6 +79,37 @@ struct CpuTwin {
     rgb_config: models::faster_rcnn::FasterRcnnConfig,
     rgb_bytes: Vec<u8>,
     rgb_what: String,
+    /// The localizer's file, or the seed and layout of its random weights.
+    localizer: Option<std::path::PathBuf>,
+    random: Option<(u64, Option<String>)>,
+}
+
+/// The networks moved to the CPU.
+struct OnCpu {
+    pp: models::PointPillars,
+    frcnn: FasterRcnn,
+    loc: Box<dyn Localizer>,
+}
+
+/// Detection Recovery's localizer for `source`: the Frustum PointNet of `file` or of random
+/// weights, on `gpu` (or the CPU), or the geometric baseline.
+fn load_localizer(
+    file: Option<&std::path::Path>,
+    source: WeightSource<'_>,
+    gpu: Option<&std::sync::Arc<gpu::GpuContext>>,
+    choice: DeviceChoice,
+) -> Result<Box<dyn Localizer>> {
+    Ok(match (source, file) {
+        (WeightSource::Files, Some(p)) => Box::new(frustum_localizer(p, gpu, choice)?),
+        (WeightSource::Files, None) | (WeightSource::Random(_, None), None) => Box::new(GeometricBaseline::default()),
+        (WeightSource::Random(..), Some(p)) => bail!("--random-weights replaces --localizer ({} given)", p.display()),
+        (WeightSource::Random(seed, Some(layout)), None) => {
+            let cfg = localizer_config(layout)?;
+            let bytes = random_localizer_bytes(&cfg, seed)?;
+            let what = format!("random weights (seed {seed}) of the {layout} layout");
+            Box::new(frustum_localizer_from_bytes(cfg, bytes, &what, gpu, choice)?)
+        }
+    })
 }
 
 /// Everything loaded once: the device, the networks, the point ops and the localizer.
@@ -94,8 +125,8 @@ pub struct Networks {
     pub ops: Box<dyn point_ops::PointOps>,
     pub loc: Box<dyn Localizer>,
     cpu_twin: Option<CpuTwin>,
-    /// The networks on the CPU once the GPU failed (see [`CpuTwin`]).
-    on_cpu: std::cell::OnceCell<(models::PointPillars, FasterRcnn)>,
+    /// The networks on the CPU once the GPU failed (see [`CpuTwin`]); the reload is tried once.
+    on_cpu: std::cell::OnceCell<Option<OnCpu>>,
 }
 
 impl Networks {
@@ -125,59 +156,81 @@ impl Networks {
         let frcnn = FasterRcnn::load_bytes(rgb_config.clone(), rgb_bytes, &rgb_what, &device)
             .map_err(|e| with_quiet(e.into()))?;
         let ops = device::point_ops_on(gpu.as_ref());
-        let loc: Box<dyn Localizer> = match (source, &a.localizer) {
-            (WeightSource::Files, Some(p)) => Box::new(frustum_localizer(p, gpu.as_ref(), choice)?),
-            (WeightSource::Files, None) | (WeightSource::Random(_, None), None) => Box::new(GeometricBaseline::default()),
-            (WeightSource::Random(..), Some(p)) => bail!("--random-weights replaces --localizer ({} given)", p.display()),
-            (WeightSource::Random(seed, Some(layout)), None) => {
-                let cfg = localizer_config(layout)?;
-                let bytes = random_localizer_bytes(&cfg, seed)?;
-                let what = format!("random weights (seed {seed}) of the {layout} layout");
-                Box::new(frustum_localizer_from_bytes(cfg, bytes, &what, gpu.as_ref(), choice)?)
-            }
-        };
+        let loc = load_localizer(a.localizer.as_deref(), source, gpu.as_ref(), choice)?;
         eprintln!("networks on {}", if device::is_gpu(&device) { "the GPU (wgpu)" } else { "the CPU" });
         let cpu_twin = match (pp_kept, rgb_kept) {
-            (Some(pp_bytes), Some(rgb_bytes)) => Some(CpuTwin { pp_config, pp_bytes, rgb_config, rgb_bytes, rgb_what }),
+            (Some(pp_bytes), Some(rgb_bytes)) => {
+                let random = match source {
+                    WeightSource::Files => None,
+                    WeightSource::Random(seed, layout) => Some((seed, layout.map(String::from))),
+                };
+                Some(CpuTwin { pp_config, pp_bytes, rgb_config, rgb_bytes, rgb_what, localizer: a.localizer.clone(), random })
+            }
             _ => None,
         };
         Ok(Networks { device, pp, range, lidar_thresholds, frcnn, classes, ops, loc, cpu_twin, on_cpu: Default::default() })
     }
 
+    fn moved(&self) -> Option<&OnCpu> {
+        self.on_cpu.get().and_then(Option::as_ref)
+    }
+
     /// PointPillars: on the device, or on the CPU after a fallback.
     pub fn pp(&self) -> &models::PointPillars {
-        self.on_cpu.get().map_or(&self.pp, |n| &n.0)
+        self.moved().map_or(&self.pp, |n| &n.pp)
     }
 
     /// Faster R-CNN: on the device, or on the CPU after a fallback.
     pub fn frcnn(&self) -> &FasterRcnn {
-        self.on_cpu.get().map_or(&self.frcnn, |n| &n.1)
+        self.moved().map_or(&self.frcnn, |n| &n.frcnn)
+    }
+
+    /// Detection Recovery's localizer: on the device, or on the CPU after a fallback.
+    pub fn loc(&self) -> &dyn Localizer {
+        self.moved().map_or(self.loc.as_ref(), |n| n.loc.as_ref())
+    }
+
+    /// Whether the networks were loaded on a GPU.
+    pub fn on_gpu(&self) -> bool {
+        device::is_gpu(&self.device)
     }
 
     /// Whether a GPU failure moved the networks to the CPU.
     pub fn fell_back(&self) -> bool {
-        self.on_cpu.get().is_some()
+        self.moved().is_some()
     }
 
-    /// After a network failed with `e`: under `--device auto` on a GPU, a one-line notice and
-    /// the networks on the CPU for the rest of the run (`true`: run the stage again); else
-    /// `false` (the frame fails with `e`).
+    /// After a network failed with `e`: under `--device auto` on a GPU, the networks (and the
+    /// localizer) on the CPU for the rest of the run, with a one-line notice (`true`: run the
+    /// stage again); else `false` (the frame fails with `e`). The reload is tried once: a
+    /// failed one is an error naming both failures, and later failures fail their frames.
     pub fn fall_back(&self, e: &anyhow::Error) -> Result<bool> {
         let Some(t) = &self.cpu_twin else { return Ok(false) };
-        if self.fell_back() {
+        if self.on_cpu.get().is_some() {
             return Ok(false);
         }
-        eprintln!("notice: {}; the networks continue on the CPU", crate::panics::one_line(e));
-        let flex = burn::tensor::Device::flex();
-        let pp = models::PointPillars::load_bytes(t.pp_config.clone(), t.pp_bytes.clone(), &flex)?;
-        let frcnn = FasterRcnn::load_bytes(t.rgb_config.clone(), t.rgb_bytes.clone(), &t.rgb_what, &flex)?;
-        let _ = self.on_cpu.set((pp, frcnn));
-        Ok(true)
-    }
-
-    /// Whether the networks run on a GPU.
-    pub fn on_gpu(&self) -> bool {
-        device::is_gpu(&self.device)
+        let reload = || -> Result<OnCpu> {
+            let flex = burn::tensor::Device::flex();
+            let pp = models::PointPillars::load_bytes(t.pp_config.clone(), t.pp_bytes.clone(), &flex)?;
+            let frcnn = FasterRcnn::load_bytes(t.rgb_config.clone(), t.rgb_bytes.clone(), &t.rgb_what, &flex)?;
+            let source = match &t.random {
+                None => WeightSource::Files,
+                Some((seed, layout)) => WeightSource::Random(*seed, layout.as_deref()),
+            };
+            let loc = load_localizer(t.localizer.as_deref(), source, None, DeviceChoice::Cpu)?;
+            Ok(OnCpu { pp, frcnn, loc })
+        };
+        match reload() {
+            Ok(n) => {
+                let _ = self.on_cpu.set(Some(n));
+                eprintln!("notice: {}; the networks continue on the CPU", crate::panics::one_line(e));
+                Ok(true)
+            }
+            Err(r) => {
+                let _ = self.on_cpu.set(None);
+                Err(r.context(format!("moving the networks to the CPU after the GPU failed ({})", crate::panics::one_line(e))))
+            }
+        }
     }
 }
 
@@ -212,7 +265,7 @@ mod tests {
         let (rgb_bytes, rgb_what) =
             net_weights(WeightSource::Files, s.rgb_weights.as_deref(), "", contract_of(&rgb_config), s.rgb_keys.as_deref()).unwrap();
         let pp_config = pointpillars_config(s.lidar_model_config.as_deref()).unwrap();
-        nets.cpu_twin = Some(CpuTwin { pp_config, pp_bytes, rgb_config, rgb_bytes, rgb_what });
+        nets.cpu_twin = Some(CpuTwin { pp_config, pp_bytes, rgb_config, rgb_bytes, rgb_what, localizer: None, random: None });
         let points: Vec<[f32; 4]> = (0..400).map(|i| [5.0 + (i % 20) as f32, -4.0 + (i / 20) as f32 * 0.4, -1.0, 0.3]).collect();
         let before = nets.pp().detect(&points).unwrap();
         assert!(nets.fall_back(&anyhow::anyhow!("device lost")).unwrap());

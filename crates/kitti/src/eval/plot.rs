@@ -127,9 +127,15 @@ pub fn difficulty_plots(rows: &[ApRow], name: &str) -> Result<Vec<(String, Vec<u
 /// `car_3d_moderate`.
 pub fn compare_plots(sets: &[(String, Vec<ApRow>)]) -> Result<Vec<(String, Vec<u8>)>, String> {
     let mut out = Vec::new();
-    let Some((_, first)) = sets.first() else { return Ok(out) };
-    for (class, metric) in groups(first) {
+    let mut all: Vec<(geometry::Class, Metric)> = Vec::new();
+    for g in sets.iter().flat_map(|(_, rows)| groups(rows)) {
+        if !all.contains(&g) {
+            all.push(g);
+        }
+    }
+    for (class, metric) in all {
         for d in Difficulty::ALL {
+            // a set that did not evaluate this row is left out of the picture
             let curves: Vec<Curve> =
                 sets.iter().filter_map(|(name, rows)| find(rows, class, metric, d).map(|row| Curve { label: name.clone(), row })).collect();
             if curves.is_empty() {
