@@ -84,7 +84,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         }
         None => "checkpoints".to_string(),
     };
-    let rows = print_table(&times, fps);
+    let rows = print_table(&times, fps, nets.on_gpu());
     if nets.fell_back() {
         println!("note: the GPU failed during the run; the frames after it ran on the CPU (the table mixes both)");
     }
@@ -117,18 +117,25 @@ fn time_frames(pipe: &Detector<'_>, ids: &[String], frames: usize) -> Result<(Ti
     Ok((times, missing_views, frames as f64 / t0.elapsed().as_secs_f64()))
 }
 
-/// The speed table on the terminal; its rows for the JSON.
-fn print_table(times: &Timings, fps: f64) -> serde_json::Map<String, serde_json::Value> {
-    println!("| stage | mean ms | p95 ms |");
-    println!("| --- | --- | --- |");
+/// The speed table on the terminal (with each stage's device reads per frame on a GPU); its rows
+/// for the JSON.
+fn print_table(times: &Timings, fps: f64, gpu: bool) -> serde_json::Map<String, serde_json::Value> {
+    println!("| stage | mean ms | p95 ms |{}", if gpu { " device reads / frame |" } else { "" });
+    println!("| --- | --- | --- |{}", if gpu { " --- |" } else { "" });
     let mut rows = serde_json::Map::new();
     for (key, what) in STAGES {
-        if let Some(v) = times.0.get(key) {
+        if let Some(v) = times.get(key) {
             let (mean, p95) = Timings::stats(v);
-            println!("| {what} | {mean:.1} | {p95:.1} |");
-            rows.insert(key.to_string(), json!({ "what": what, "mean_ms": mean, "p95_ms": p95, "n": v.len() }));
+            let reads = times.reads_per_run(key);
+            let cell = match (gpu, reads) {
+                (true, Some(r)) => format!(" {r:.1} |"),
+                (true, None) => " |".to_string(),
+                (false, _) => String::new(),
+            };
+            println!("| {what} | {mean:.1} | {p95:.1} |{cell}");
+            rows.insert(key.to_string(), json!({ "what": what, "mean_ms": mean, "p95_ms": p95, "n": v.len(), "device_reads_per_frame": reads }));
         }
     }
-    println!("| whole pipeline | {:.1} | |", 1e3 / fps);
+    println!("| whole pipeline | {:.1} | |{}", 1e3 / fps, if gpu { " |" } else { "" });
     rows
 }

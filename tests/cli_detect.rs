@@ -128,6 +128,35 @@ fn detect_gives_the_files_of_lidar_rgb_and_fuse() {
     assert_eq!(results(&cut), fused, "the resumed run's results differ from the uninterrupted run's");
 }
 
+/// `hlcf bench` counts each stage's reads of device memory (every one a synchronisation with the
+/// GPU) and prints them on a GPU; on the CPU engine nothing is read from a device.
+#[test]
+fn bench_counts_the_device_reads() {
+    let d = tempfile::tempdir().unwrap();
+    let bench = |device: &str, json: &Path| {
+        let o = run(hlcf(&["bench", "--data", "data/sample", "--random-weights", "1", "--random-localizer", "none", "--frames", "1", "--device", device])
+            .args(["--lidar-model-config", &format!("{PP}/tiny_config.json"), "--lidar-keys", &format!("{PP}/tiny_keys.tsv")])
+            .args(["--rgb-model-config", &format!("{FR}/tiny_config.json"), "--rgb-keys", &format!("{FR}/tiny_keys.tsv"), "--json"])
+            .arg(json));
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap();
+        (String::from_utf8_lossy(&o.stdout).into_owned(), v)
+    };
+    let (_, cpu) = bench("cpu", &d.path().join("cpu.json"));
+    for stage in ["lidar", "rgb_both_views", "detection_recovery"] {
+        assert_eq!(cpu["stages"][stage]["device_reads_per_frame"].as_f64(), Some(0.0), "{stage}: {cpu}");
+    }
+    if !common::gpu_expected() {
+        return;
+    }
+    let (table, gpu) = bench("gpu", &d.path().join("gpu.json"));
+    assert!(table.contains("device reads / frame"), "{table}");
+    for stage in ["lidar", "rgb_both_views"] {
+        let n = gpu["stages"][stage]["device_reads_per_frame"].as_f64().unwrap();
+        assert!(n >= 1.0 && n.fract() == 0.0, "{stage}: {n} reads a frame ({gpu})");
+    }
+}
+
 /// Monocular data (a root without image_3/, as many users download KITTI): `detect` runs the left
 /// view alone with one notice and exit status 0, and gives the files of `lidar` + `rgb --view
 /// left` + `fuse` without a right input; `--views both` there fails each frame's right view.

@@ -16,8 +16,10 @@ use std::sync::{Arc, Mutex};
 use wgpu::util::DeviceExt;
 
 mod adapter;
+mod readback;
 mod sampling;
 pub use adapter::{choose_adapter, AdapterChoice, AdapterPolicy, AdapterSummary};
+pub use readback::{count_device_read, device_reads};
 pub use sampling::{GpuSamplingOps, SamplingGpuError};
 
 const FRUSTUM_CROP_WGSL: &str = include_str!("../../../shaders/frustum_crop.wgsl");
@@ -180,6 +182,7 @@ impl GpuContext {
             self.queue.submit([enc.finish()]);
             return Ok(Vec::new());
         }
+        count_device_read();
         let bytes = (len * 4) as u64;
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),

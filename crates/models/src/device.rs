@@ -28,7 +28,11 @@ pub fn guarded<T>(stage: &str, device: &Device, f: impl FnOnce() -> Result<T, Er
     GUARD_DEPTH.with(|d| d.set(d.get() + 1));
     let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
     GUARD_DEPTH.with(|d| d.set(d.get() - 1));
+    let on = if *device == Device::flex() { "the CPU (flex)" } else { "the GPU (wgpu)" };
     match res {
+        // a device error returned rather than panicked (a failed read-back): named here too,
+        // unless an inner stage already named it
+        Ok(Err(Error::Backend(m))) if !m.contains(STAGE_FAILED) => Err(Error::Backend(format!("{stage} on {on}{STAGE_FAILED}{m}"))),
         Ok(r) => r,
         Err(payload) => {
             let msg = payload
@@ -36,11 +40,13 @@ pub fn guarded<T>(stage: &str, device: &Device, f: impl FnOnce() -> Result<T, Er
                 .map(String::as_str)
                 .or_else(|| payload.downcast_ref::<&str>().copied())
                 .unwrap_or("(no message)");
-            let on = if *device == Device::flex() { "the CPU (flex)" } else { "the GPU (wgpu)" };
-            Err(Error::Backend(format!("{stage} on {on} failed: {msg}")))
+            Err(Error::Backend(format!("{stage} on {on}{STAGE_FAILED}{msg}")))
         }
     }
 }
+
+/// What [`guarded`] writes between a stage's name and the device's message.
+const STAGE_FAILED: &str = " failed: ";
 
 thread_local! {
     static GUARD_DEPTH: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };

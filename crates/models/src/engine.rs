@@ -14,7 +14,14 @@ pub enum Engine {
     Host,
 }
 
-/// A float tensor's values on the host.
+/// A float tensor's values on the host: the networks' one read of device memory (a read from a
+/// GPU tensor is counted, [`gpu::device_reads`]).
 pub fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, Error> {
-    t.into_data().try_into_vec::<f32>().map_err(|e| Error::Backend(format!("{e:?}")))
+    if t.device() != burn::tensor::Device::flex() {
+        gpu::count_device_read();
+    }
+    t.try_into_data()
+        .map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))?
+        .try_into_vec::<f32>()
+        .map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))
 }

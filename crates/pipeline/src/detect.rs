@@ -175,19 +175,24 @@ impl<'a> Detector<'a> {
     /// The branches and the fusion on a frame already read.
     pub fn frame_read(&self, id: &str, read: FrameRead, times: &mut Timings) -> Result<FrameOut> {
         let FrameRead { pre, images } = read;
-        let t = Instant::now();
+        let (t, r) = (Instant::now(), gpu::device_reads());
         let lidar = self.lidar(&pre)?;
         times.add("lidar", t);
-        let t = Instant::now();
+        times.add_reads_since("lidar", r);
+        let (t, r) = (Instant::now(), gpu::device_reads());
         let (views, view_errors) = self.rgb(&images)?;
-        times.add(if self.views == Views::Both { "rgb_both_views" } else { "rgb_left_view" }, t);
-        let t = Instant::now();
+        let rgb_stage = if self.views == Views::Both { "rgb_both_views" } else { "rgb_left_view" };
+        times.add(rgb_stage, t);
+        times.add_reads_since(rgb_stage, r);
+        let (t, r) = (Instant::now(), gpu::device_reads());
         let (fused, report) = self.fuser().fuse_frame(id, Some(&pre), |calib| {
             let view = |k: usize| views.get(k).and_then(|v| v.as_deref()).map(det2d_of);
             Ok(BranchDets { lidar: lidar_frame(lidar.clone(), calib, false), left: view(0), right: view(1) })
         })?;
         let total = t.elapsed().as_secs_f64() * 1e3;
         let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        // the fusion's reads are Detection Recovery's (the point kernels, the localizer)
+        times.add_reads_since("detection_recovery", r);
         let (m, s, r) = (ms(report.times.matching), ms(report.times.semantic), ms(report.times.recovery));
         times.add_ms("bbox_matching", m);
         times.add_ms("semantic_fusion", s);

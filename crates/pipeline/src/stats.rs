@@ -1,18 +1,36 @@
-//! What a run measures: per-stage wall times (mean and p95) and the process's memory.
+//! What a run measures: per-stage wall times (mean and p95), device reads, the process's memory.
 
 use serde_json::json;
+use std::collections::BTreeMap;
 use std::time::Instant;
 
-/// Per-stage wall times (ms), for the summary's and the benchmark's mean and p95.
+/// Per-stage wall times (ms), for the summary's and the benchmark's mean and p95, and per-stage
+/// counts of device reads (each a synchronisation with the GPU; [`gpu::device_reads`]).
 #[derive(Default)]
-pub struct Timings(pub std::collections::BTreeMap<&'static str, Vec<f64>>);
+pub struct Timings {
+    ms: BTreeMap<&'static str, Vec<f64>>,
+    reads: BTreeMap<&'static str, Vec<u64>>,
+}
 
 impl Timings {
     pub fn add(&mut self, stage: &'static str, t: Instant) {
         self.add_ms(stage, t.elapsed().as_secs_f64() * 1e3);
     }
     pub fn add_ms(&mut self, stage: &'static str, ms: f64) {
-        self.0.entry(stage).or_default().push(ms);
+        self.ms.entry(stage).or_default().push(ms);
+    }
+    /// The device reads of one run of `stage` since the count `before`.
+    pub fn add_reads_since(&mut self, stage: &'static str, before: u64) {
+        self.reads.entry(stage).or_default().push(gpu::device_reads() - before);
+    }
+    /// A stage's times.
+    pub fn get(&self, stage: &str) -> Option<&[f64]> {
+        self.ms.get(stage).map(Vec::as_slice)
+    }
+    /// A stage's device reads per run (mean), where counted.
+    pub fn reads_per_run(&self, stage: &str) -> Option<f64> {
+        let v = self.reads.get(stage)?;
+        Some(v.iter().sum::<u64>() as f64 / v.len().max(1) as f64)
     }
     /// (mean, p95) of a stage.
     pub fn stats(v: &[f64]) -> (f64, f64) {
@@ -23,9 +41,13 @@ impl Timings {
     }
     pub fn json(&self) -> serde_json::Value {
         let mut m = serde_json::Map::new();
-        for (k, v) in &self.0 {
+        for (k, v) in &self.ms {
             let (mean, p95) = Self::stats(v);
-            m.insert(k.to_string(), json!({ "mean_ms": mean, "p95_ms": p95, "n": v.len() }));
+            let mut row = json!({ "mean_ms": mean, "p95_ms": p95, "n": v.len() });
+            if let Some(r) = self.reads_per_run(k) {
+                row["device_reads_mean"] = json!(r);
+            }
+            m.insert(k.to_string(), row);
         }
         serde_json::Value::Object(m)
     }

@@ -156,10 +156,7 @@ impl FrustumPointNet {
 
 /// The boxes of a forward's `batch` frustums: its centres and outputs read back and [`decode`]d.
 pub fn predictions(cfg: &FrustumPointNetConfig, f: Forward, batch: usize) -> Result<Vec<Prediction>, Error> {
-    let read = |t: burn::tensor::Tensor<2>| {
-        let what = |e: &dyn std::fmt::Debug| Error::Backend(format!("reading the localizer's output: {e:?}"));
-        t.try_into_data().map_err(|e| what(&e))?.try_to_vec::<f32>().map_err(|e| what(&e))
-    };
+    let read = |t: burn::tensor::Tensor<2>| crate::to_vec(t).map_err(|e| e.within("the localizer's output"));
     let (seg, tnet, out) = (read(f.seg_center)?, read(f.tnet_center)?, read(f.outputs)?);
     let oc = cfg.output_channels();
     Ok((0..batch)

@@ -559,9 +559,7 @@ pub struct Forward {
 }
 
 fn host_f32(t: Tensor<2>) -> Result<Vec<f32>, Error> {
-    t.try_into_data()
-        .map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))?
-        .try_to_vec::<f32>().map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))
+    crate::to_vec(t)
 }
 
 impl FrustumPointNetNet {
