@@ -70,25 +70,45 @@ impl NetSettings {
     }
 }
 
-/// What the networks need to load again on the CPU: kept under `--device auto` on a GPU, so
-/// that a GPU failing at run time moves the rest of the run to the CPU engine (as `hlcf lidar`
-/// and `hlcf rgb` do).
+/// Where the networks came from, to load them again on the CPU: kept under `--device auto` on a
+/// GPU, so that a GPU failing at run time moves the rest of the run to the CPU engine (as `hlcf
+/// lidar` and `hlcf rgb` do). The weights are read (or drawn from the seed) again then, not held.
 struct CpuTwin {
-    pp_config: models::PointPillarsConfig,
-    pp_bytes: Vec<u8>,
-    rgb_config: models::faster_rcnn::FasterRcnnConfig,
-    rgb_bytes: Vec<u8>,
-    rgb_what: String,
-    /// The localizer's file, or the seed and layout of its random weights.
-    localizer: Option<std::path::PathBuf>,
+    settings: NetSettings,
+    /// The seed and localizer layout of random weights; `None`: the files.
     random: Option<(u64, Option<String>)>,
 }
 
-/// The networks moved to the CPU.
-struct OnCpu {
+/// The three networks of a run on one device.
+struct Models {
     pp: models::PointPillars,
     frcnn: FasterRcnn,
     loc: Box<dyn Localizer>,
+}
+
+/// Load the networks of `a` (or random weights, by `source`) on `device` (the GPU of `gpu`, or the
+/// CPU).
+fn load_models(
+    a: &NetSettings,
+    source: WeightSource<'_>,
+    gpu: Option<&std::sync::Arc<gpu::GpuContext>>,
+    device: &burn::tensor::Device,
+    choice: DeviceChoice,
+) -> Result<Models> {
+    let pp_model = weights_convert::Model::PointPillarsKitti3Class;
+    let (pp_bytes, pp_what) = net_weights(source, a.lidar_weights.as_deref(), "--lidar-weights", pp_model, a.lidar_keys.as_deref())?;
+    let pp = models::PointPillars::load_bytes(pointpillars_config(a.lidar_model_config.as_deref())?, pp_bytes, device)
+        .map_err(|e| with_quiet(e.into()))
+        .with_context(|| format!("loading {pp_what}"))?;
+    if let Some(why) = pp.engine_fallback() {
+        eprintln!("notice: PointPillars: {why}");
+    }
+    let rgb_config = faster_rcnn_config(a.rgb_model_config.as_deref())?;
+    let (rgb_bytes, rgb_what) =
+        net_weights(source, a.rgb_weights.as_deref(), "--rgb-weights", contract_of(&rgb_config), a.rgb_keys.as_deref())?;
+    let frcnn = FasterRcnn::load_bytes(rgb_config, rgb_bytes, &rgb_what, device).map_err(|e| with_quiet(e.into()))?;
+    let loc = load_localizer(a.localizer.as_deref(), source, gpu, choice)?;
+    Ok(Models { pp, frcnn, loc })
 }
 
 /// Detection Recovery's localizer for `source`: the Frustum PointNet of `file` or of random
@@ -126,7 +146,7 @@ pub struct Networks {
     pub loc: Box<dyn Localizer>,
     cpu_twin: Option<CpuTwin>,
     /// The networks on the CPU once the GPU failed (see [`CpuTwin`]); the reload is tried once.
-    on_cpu: std::cell::OnceCell<Option<OnCpu>>,
+    on_cpu: std::cell::OnceCell<Option<Models>>,
 }
 
 impl Networks {
@@ -136,42 +156,22 @@ impl Networks {
         // one GPU context for the networks and the point kernels
         let gpu = device::gpu_context(choice, "the networks and point kernels")?;
         let device = device::burn_device_on(gpu.as_ref(), choice)?;
-        let pp_config = pointpillars_config(a.lidar_model_config.as_deref())?;
-        let range = pp_config.point_cloud_range;
-        let pp_model = weights_convert::Model::PointPillarsKitti3Class;
-        let (pp_bytes, pp_what) = net_weights(source, a.lidar_weights.as_deref(), "--lidar-weights", pp_model, a.lidar_keys.as_deref())?;
-        let keep = device::falls_back(&device, choice);
-        let pp_kept = keep.then(|| pp_bytes.clone());
-        let pp = models::PointPillars::load_bytes(pp_config.clone(), pp_bytes, &device)
-            .map_err(|e| with_quiet(e.into()))
-            .with_context(|| format!("loading {pp_what}"))?;
-        if let Some(why) = pp.engine_fallback() {
-            eprintln!("notice: PointPillars: {why}");
-        }
-        let rgb_config = faster_rcnn_config(a.rgb_model_config.as_deref())?;
-        let classes = classes_of(&rgb_config)?;
-        let (rgb_bytes, rgb_what) =
-            net_weights(source, a.rgb_weights.as_deref(), "--rgb-weights", contract_of(&rgb_config), a.rgb_keys.as_deref())?;
-        let rgb_kept = keep.then(|| rgb_bytes.clone());
-        let frcnn = FasterRcnn::load_bytes(rgb_config.clone(), rgb_bytes, &rgb_what, &device)
-            .map_err(|e| with_quiet(e.into()))?;
+        let range = pointpillars_config(a.lidar_model_config.as_deref())?.point_cloud_range;
+        let classes = classes_of(&faster_rcnn_config(a.rgb_model_config.as_deref())?)?;
+        let Models { pp, frcnn, loc } = load_models(a, source, gpu.as_ref(), &device, choice)?;
         let ops = device::point_ops_on(gpu.as_ref());
-        let loc = load_localizer(a.localizer.as_deref(), source, gpu.as_ref(), choice)?;
         eprintln!("networks on {}", if device::is_gpu(&device) { "the GPU (wgpu)" } else { "the CPU" });
-        let cpu_twin = match (pp_kept, rgb_kept) {
-            (Some(pp_bytes), Some(rgb_bytes)) => {
-                let random = match source {
-                    WeightSource::Files => None,
-                    WeightSource::Random(seed, layout) => Some((seed, layout.map(String::from))),
-                };
-                Some(CpuTwin { pp_config, pp_bytes, rgb_config, rgb_bytes, rgb_what, localizer: a.localizer.clone(), random })
-            }
-            _ => None,
-        };
+        let cpu_twin = device::falls_back(&device, choice).then(|| CpuTwin {
+            settings: a.clone(),
+            random: match source {
+                WeightSource::Files => None,
+                WeightSource::Random(seed, layout) => Some((seed, layout.map(String::from))),
+            },
+        });
         Ok(Networks { device, pp, range, lidar_thresholds, frcnn, classes, ops, loc, cpu_twin, on_cpu: Default::default() })
     }
 
-    fn moved(&self) -> Option<&OnCpu> {
+    fn moved(&self) -> Option<&Models> {
         self.on_cpu.get().and_then(Option::as_ref)
     }
 
@@ -209,17 +209,11 @@ impl Networks {
         if self.on_cpu.get().is_some() {
             return Ok(false);
         }
-        let reload = || -> Result<OnCpu> {
-            let flex = burn::tensor::Device::flex();
-            let pp = models::PointPillars::load_bytes(t.pp_config.clone(), t.pp_bytes.clone(), &flex)?;
-            let frcnn = FasterRcnn::load_bytes(t.rgb_config.clone(), t.rgb_bytes.clone(), &t.rgb_what, &flex)?;
-            let source = match &t.random {
-                None => WeightSource::Files,
-                Some((seed, layout)) => WeightSource::Random(*seed, layout.as_deref()),
-            };
-            let loc = load_localizer(t.localizer.as_deref(), source, None, DeviceChoice::Cpu)?;
-            Ok(OnCpu { pp, frcnn, loc })
+        let source = match &t.random {
+            None => WeightSource::Files,
+            Some((seed, layout)) => WeightSource::Random(*seed, layout.as_deref()),
         };
+        let reload = || load_models(&t.settings, source, None, &burn::tensor::Device::flex(), DeviceChoice::Cpu);
         match reload() {
             Ok(n) => {
                 let _ = self.on_cpu.set(Some(n));
@@ -259,13 +253,7 @@ mod tests {
         assert!(!nets.fall_back(&anyhow::anyhow!("a frame's error")).unwrap());
         assert!(!nets.fell_back());
 
-        let pp_model = weights_convert::Model::PointPillarsKitti3Class;
-        let (pp_bytes, _) = net_weights(WeightSource::Files, s.lidar_weights.as_deref(), "", pp_model, s.lidar_keys.as_deref()).unwrap();
-        let rgb_config = faster_rcnn_config(s.rgb_model_config.as_deref()).unwrap();
-        let (rgb_bytes, rgb_what) =
-            net_weights(WeightSource::Files, s.rgb_weights.as_deref(), "", contract_of(&rgb_config), s.rgb_keys.as_deref()).unwrap();
-        let pp_config = pointpillars_config(s.lidar_model_config.as_deref()).unwrap();
-        nets.cpu_twin = Some(CpuTwin { pp_config, pp_bytes, rgb_config, rgb_bytes, rgb_what, localizer: None, random: None });
+        nets.cpu_twin = Some(CpuTwin { settings: s.clone(), random: None });
         let points: Vec<[f32; 4]> = (0..400).map(|i| [5.0 + (i % 20) as f32, -4.0 + (i / 20) as f32 * 0.4, -1.0, 0.3]).collect();
         let before = nets.pp().detect(&points).unwrap();
         assert!(nets.fall_back(&anyhow::anyhow!("device lost")).unwrap());
