@@ -68,6 +68,11 @@ impl FusionInputs {
     pub fn config(&self) -> Result<FusionConfig> {
         pipeline::inputs::fusion_config(self.config.as_deref(), self.paper, &self.set)
     }
+
+    /// The keys given in --config or by --set (not left to the defaults).
+    pub fn given_keys(&self) -> Result<Vec<String>> {
+        pipeline::inputs::given_keys(self.config.as_deref(), &self.set)
+    }
 }
 
 #[derive(clap::Args)]
@@ -96,8 +101,9 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
     device: DeviceChoice,
     /// A score model from `hlcf fuse-fit`: it replaces the rule-based score of the LiDAR boxes
-    /// (matching, recovery and labels unchanged). Refused under other fusion settings and for
-    /// frames it was fitted on.
+    /// (matching and recovery unchanged) and brings the LiDAR score transform, floor and label
+    /// policy the fit chose; a --config / --set value that contradicts them is refused. Refused
+    /// under other fusion settings and for frames it was fitted on.
     #[arg(long)]
     score_model: Option<PathBuf>,
     /// Fuse frames the score model was fitted on anyway (its scores there are optimistic).
@@ -143,7 +149,7 @@ pub fn run(args: Args) -> Result<()> {
     let right = args.inputs.rgb_right.as_deref().map(Rgb::open).transpose()?;
     let ids = pipeline::batch::split_ids(&root, args.split.as_deref())?;
     let model = match &args.score_model {
-        Some(p) => Some(crate::fuse_fit_cmd::open_model(p, &mut cfg, &ids, args.allow_fit_frames)?),
+        Some(p) => Some(crate::fuse_fit_cmd::open_model(p, &mut cfg, &args.inputs.given_keys()?, &ids, args.allow_fit_frames)?),
         None => None,
     };
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;

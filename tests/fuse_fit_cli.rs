@@ -1,7 +1,8 @@
 //! `hlcf fuse-fit` and `hlcf fuse --score-model` end to end on the DEV frames: fit on half the
 //! frames, fuse the other half (it gains over the LiDAR input at Car 3D moderate), and the
-//! refusals: frames the model was fitted on, other fusion settings, a file of another version or
-//! not a model at all, each naming the model file.
+//! refusals: frames the model was fitted on, a `--set` that contradicts a setting the fit chose,
+//! other fusion settings, a file of another version or not a model at all, each naming the model
+//! file.
 //!
 //! Needs ../shared (the testdata locator; a failure in CI when absent).
 
@@ -63,13 +64,21 @@ fn fit_on_half_of_dev_fuse_the_other_half_and_refuse_what_does_not_fit() {
     assert!(!o.status.success() && err.contains(&model) && err.contains("fit set"), "{err}");
     assert!(fuse("fit.txt", "fit_out", &["--allow-fit-frames"]).status.success());
 
+    // A given key that contradicts a setting the fit chose: refused, both values named.
+    let o = fuse("held.txt", "contra", &["--set", "lidar.score_thresholds=[0.5,0.5,0.5]"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains(&model) && err.contains("lidar.score_thresholds = [0.5, 0.5, 0.5] was given, the model was fitted with ["),
+        "{err}"
+    );
+
     // Other fusion settings than the fit's.
     let o = fuse("held.txt", "other", &["--set", "matching.tau_b=0.6"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains(&model) && err.contains("matching.tau_b"), "{err}");
 
     // Not a model of this version, not a model at all.
-    for (bad, what) in [(text.replace("version = 1", "version = 7"), "version"), ("[x]\ny = 1\n".to_string(), "not an hlcf-score-model")] {
+    for (bad, what) in [(text.replace("version = 2", "version = 7"), "version"), ("[x]\ny = 1\n".to_string(), "not an hlcf-score-model")] {
         std::fs::write(&model, bad).unwrap();
         let o = fuse("held.txt", "bad", &[]);
         let err = String::from_utf8_lossy(&o.stderr);

@@ -353,6 +353,29 @@ impl FusionConfig {
     }
 }
 
+/// The dotted keys a configuration text sets (`matching.tau_b`, `lidar.score_thresholds`, ...)
+/// and those of `--set` assignments: what the user gave rather than left to the defaults. A text
+/// that is not TOML gives none (reading it reports the error).
+pub fn given_keys(text: Option<&str>, set: &[String]) -> Vec<String> {
+    fn walk(prefix: &str, t: &toml::Table, out: &mut Vec<String>) {
+        for (k, v) in t {
+            let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+            match v {
+                toml::Value::Table(inner) => walk(&key, inner, out),
+                _ => out.push(key),
+            }
+        }
+    }
+    let mut out = Vec::new();
+    if let Some(t) = text.and_then(|t| toml::from_str::<toml::Table>(t).ok()) {
+        walk("", &t, &mut out);
+    }
+    out.extend(set.iter().filter_map(|a| a.split_once('=')).map(|(k, _)| k.trim().to_string()));
+    out.sort();
+    out.dedup();
+    out
+}
+
 /// `1` where the key holds a float becomes `1.0` (also inside arrays); anything else unchanged.
 fn coerce(old: &toml::Value, new: toml::Value) -> toml::Value {
     match (old, new) {

@@ -7,6 +7,9 @@
 //!   [`pipeline::fuse_frame`], and [`pipeline::match_and_fuse`] without recovery.
 //! - [`score_model`]: a fitted score fusion (logistic, monotone in the LiDAR score) that can
 //!   replace Semantic Fusion's rule-based score.
+//! - [`recovered_model`]: the score model's part for Detection Recovery's boxes.
+//! - [`selection`]: the settings `fuse-fit` chose by cross-validation (score transform, floor,
+//!   label policy), as a model records them.
 //! - [`assign`]: rectangular linear sum assignment (Jonker-Volgenant / SciPy's algorithm).
 //!
 //! Every threshold lives in [`config::FusionConfig`]. Fusion knows nothing of Burn: points go
@@ -19,6 +22,8 @@ pub mod config;
 pub mod localizer;
 pub mod matching;
 pub mod pipeline;
+pub mod recovered_model;
 pub mod recovery;
 pub mod score_model;
+pub mod selection;
 pub mod semantic;

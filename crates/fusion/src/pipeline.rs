@@ -7,6 +7,7 @@ use crate::localizer::Localizer;
 use crate::matching::{match_boxes, LidarStatus, ViewInput};
 use point_ops::PointOps;
 use crate::recovery::{recover, RecoveryInput};
+use crate::recovered_model::RecoveredEvidence;
 use crate::score_model::{BoxEvidence, ScoreModel, ViewEvidence};
 use crate::semantic::{self, Labelled};
 use geometry::{Calib, Det2d, Det3d, ImageSize, View};
@@ -201,8 +202,8 @@ pub fn match_and_fuse(input: &FrameInput, cfg: &FusionConfig) -> FrameOutput {
 }
 
 /// [`fuse_frame`] with a fitted score model: it replaces the rule-based score of every LiDAR box
-/// the pipeline outputs whose class it has a model for (matching, recovery and labels unchanged;
-/// recovered boxes keep their rule-based score). `ops` also counts the points inside the boxes
+/// the pipeline outputs whose class it has a model for, and of every recovered box whose class
+/// its recovered-box part has a model for (matching, recovery and labels unchanged). `ops` also counts the points inside the boxes
 /// when the model uses them (`input.points` must then be given).
 pub fn fuse_frame_scored(input: &FrameInput, cfg: &FusionConfig, model: &ScoreModel, ops: &dyn PointOps, loc: &dyn Localizer) -> FrameOutput {
     let ev = if model.uses_points() { Evidence::WithPoints(ops) } else { Evidence::Plain };
@@ -218,19 +219,47 @@ pub fn match_and_fuse_scored(input: &FrameInput, cfg: &FusionConfig, model: &Sco
 /// the rows a score model is fitted on, as (index in `input.lidar`, evidence). `points`: count the
 /// points inside the boxes with it (needs `input.points`).
 pub fn lidar_evidence(input: &FrameInput, cfg: &FusionConfig, points: Option<&dyn PointOps>) -> Vec<(usize, BoxEvidence)> {
+    fit_evidence(input, cfg, None, points).lidar
+}
+
+/// A frame's rows for a score model's fit.
+#[derive(Debug, Clone, Default)]
+pub struct FitEvidence {
+    /// Per LiDAR box output: its index in `input.lidar` and its evidence.
+    pub lidar: Vec<(usize, BoxEvidence)>,
+    /// Per recovered box (with `rec` given and recovery running): the box and its evidence.
+    pub recovered: Vec<(Det3d, RecoveredEvidence)>,
+}
+
+/// The evidence of the LiDAR boxes (see [`lidar_evidence`]) and, with `rec`, of the boxes
+/// Detection Recovery adds (rule-based scores throughout).
+pub fn fit_evidence(
+    input: &FrameInput,
+    cfg: &FusionConfig,
+    rec: Option<(&dyn PointOps, &dyn Localizer)>,
+    points: Option<&dyn PointOps>,
+) -> FitEvidence {
     let ev = match points {
         Some(ops) => Evidence::WithPoints(ops),
         None => Evidence::Plain,
     };
-    let (out, ev, _) = fuse_frame_with(input, cfg, None, None, ev);
-    out.dets
-        .iter()
-        .zip(ev)
-        .filter_map(|(d, e)| match d.origin {
-            Origin::Lidar { index, .. } => Some((index, e)),
-            Origin::Recovered => None,
-        })
-        .collect()
+    let (out, ev, _) = fuse_frame_with(input, cfg, rec, None, ev);
+    let mut lidar = Vec::new();
+    let mut rec_dets = Vec::new();
+    for d in &out.dets {
+        match d.origin {
+            Origin::Lidar { index, .. } => lidar.push(index),
+            Origin::Recovered => rec_dets.push(d.det),
+        }
+    }
+    FitEvidence { lidar: lidar.into_iter().zip(ev.lidar).collect(), recovered: rec_dets.into_iter().zip(ev.recovered).collect() }
+}
+
+/// The evidence gathered while fusing a frame.
+#[derive(Default)]
+struct Gathered {
+    lidar: Vec<BoxEvidence>,
+    recovered: Vec<RecoveredEvidence>,
 }
 
 /// Whether (and how) the evidence of the LiDAR boxes is gathered.
@@ -269,7 +298,7 @@ fn fuse_frame_with(
     rec: Option<(&dyn PointOps, &dyn Localizer)>,
     model: Option<&ScoreModel>,
     evidence: Evidence,
-) -> (FrameOutput, Vec<BoxEvidence>, StageTimes) {
+) -> (FrameOutput, Gathered, StageTimes) {
     let mut times = StageTimes::default();
     let mut ev_out: Vec<BoxEvidence> = Vec::new();
     let mut st = FrameStats {
@@ -399,6 +428,7 @@ fn fuse_frame_with(
         }
     }
 
+    let mut recovered_ev: Vec<RecoveredEvidence> = Vec::new();
     st.recovery = if !cfg.modules.recovery || rec.is_none() {
         RecoveryRun::Off
     } else if right.is_none() {
@@ -419,15 +449,53 @@ fn fuse_frame_with(
         };
         let rcfg = crate::recovery::RecoveryConfig { prior: cfg.semantic.prior, ..cfg.recovery.clone() };
         let t = std::time::Instant::now();
-        let r = recover(&rin, &rcfg, ops, loc);
+        let mut r = recover(&rin, &rcfg, ops, loc);
         times.recovery += t.elapsed();
         st.pairs = r.stats.pairs;
         st.frustums_kept = r.stats.frustums_kept;
         st.recovered = r.dets.len();
-        st.localizer_error = r.stats.localizer_error;
+        st.localizer_error = r.stats.localizer_error.take();
+        let scores = model.filter(|m| m.scores_recovered());
+        if !r.dets.is_empty() && (scores.is_some() || !matches!(evidence, Evidence::None)) {
+            recovered_ev = recovered_evidence(&rin, &r, cfg.semantic.prior, ops);
+            if let Some(md) = scores {
+                for (d, e) in r.dets.iter_mut().zip(&recovered_ev) {
+                    if let Some(s) = md.score_recovered(e) {
+                        d.score = s;
+                    }
+                }
+            }
+        }
         out.extend(r.dets.into_iter().map(|det| FusedDet { det, origin: Origin::Recovered }));
     }
     st.out = out.len();
-    (FrameOutput { dets: out, stats: st }, ev_out, times)
+    (FrameOutput { dets: out, stats: st }, Gathered { lidar: ev_out, recovered: recovered_ev }, times)
 }
 
+
+/// The evidence of each recovered box of `r` (same order): its pair's 2D scores and classes, the
+/// verification IoUs, the frustum's points and the points inside the box.
+fn recovered_evidence(rin: &RecoveryInput, r: &crate::recovery::RecoveryOutput, prior: f64, ops: &dyn PointOps) -> Vec<RecoveredEvidence> {
+    let boxes: Vec<geometry::Box3d> = r.dets.iter().map(|d| d.bbox).collect();
+    let (counts, _) = ops.points_in_boxes(rin.points, &boxes);
+    r.dets
+        .iter()
+        .zip(&r.links)
+        .zip(counts)
+        .map(|((d, link), box_points)| {
+            let (l, rr) = (&rin.left[link.left], &rin.right[link.right]);
+            let (_, rgb_score) = crate::recovery::score::label_and_score(l, rr, prior);
+            RecoveredEvidence {
+                class: d.class,
+                rgb_score,
+                views_agree: l.class == rr.class,
+                iou_left: link.iou_left,
+                iou_right: link.iou_right,
+                frustum_points: link.frustum_points as u32,
+                box_points,
+                height_px: l.bbox.height(),
+                distance: d.bbox.x.hypot(d.bbox.y),
+            }
+        })
+        .collect()
+}

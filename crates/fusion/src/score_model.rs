@@ -1,6 +1,10 @@
 //! Fitted score fusion: a small logistic model, fitted on a labelled split, that replaces the
 //! rule-based score of Semantic Fusion for the LiDAR boxes the pipeline outputs (matching,
-//! recovery and labels stay as they are).
+//! recovery and labels stay as they are), and, where the fit saw recovered boxes, the rule-based
+//! score of Detection Recovery's boxes on the same scale ([`crate::recovered_model`]). The
+//! settings it was fitted under that `fuse-fit` chose by cross-validation (score transform, floor,
+//! label policy) are recorded with it ([`crate::selection`]) and applied by
+//! [`ScoreModel::apply_settings`].
 //!
 //! Evidence per LiDAR box ([`BoxEvidence`], what the pipeline already has): its calibrated score,
 //! per view whether it is in view and the matched 2D box's class, calibrated score and IoU (or
@@ -33,13 +37,18 @@
 //! weight per feature, on the raw features.
 
 use crate::config::{FusionConfig, ScoreMap, Unmatched};
+use crate::recovered_model::{fit_recovered, RecoveredEvidence, RecoveredSample, RECOVERED_FEATURES, RECOVERED_MONOTONE};
+use crate::selection::{show_thresholds, Selection, FLOOR_KEY, LABEL_KEY};
 use geometry::{bev_iou, iou_2d, iou_3d, Box2d, Box3d, Class, Det3d};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 pub const FORMAT: &str = "hlcf-score-model";
-pub const VERSION: u32 = 1;
+/// Version 2 adds the fit's cross-validated choice of settings ([`Selection`]); version 1 files
+/// (no choice recorded) are still read.
+pub const VERSION: u32 = 2;
+const READABLE_VERSIONS: [u32; 2] = [1, 2];
 
 /// The features, in order. `log1p_points` is present only in models fitted with points.
 pub const FEATURES: [&str; 18] = [
@@ -292,6 +301,18 @@ pub struct ScoreModel {
     pub inputs: ModelInputs,
     pub fit_frames: Vec<String>,
     pub classes: Vec<ClassModel>,
+    /// The recovered boxes' features and per class their model (version 2; empty where the fit
+    /// had no recovered boxes: they keep the rule-based score).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub recovered_features: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub recovered: Vec<ClassModel>,
+    /// The settings the fit chose by cross-validation and its figures (version 2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<Selection>,
+    /// Per class index, the recovered boxes' model (not in the file).
+    #[serde(skip)]
+    by_class_recovered: [Option<usize>; 3],
     /// Per class index: the model, for scoring (not in the file).
     #[serde(skip)]
     by_class: [Option<usize>; 3],
@@ -367,6 +388,10 @@ impl ScoreModel {
             inputs: ModelInputs::of(cfg),
             fit_frames,
             classes,
+            recovered_features: Vec::new(),
+            recovered: Vec::new(),
+            selection: None,
+            by_class_recovered: [None; 3],
             by_class: [None; 3],
             points: opts.points,
         };
@@ -379,8 +404,11 @@ impl ScoreModel {
         if self.format != FORMAT {
             return Err(format!("not an {FORMAT} file (format = {:?})", self.format));
         }
-        if self.version != VERSION {
-            return Err(format!("model version {} is not the version this hlcf reads ({VERSION})", self.version));
+        if !READABLE_VERSIONS.contains(&self.version) {
+            return Err(format!("model version {} is not a version this hlcf reads ({READABLE_VERSIONS:?})", self.version));
+        }
+        if let Some(s) = &self.selection {
+            s.check()?;
         }
         let points = self.features.last().is_some_and(|f| f == POINTS_FEATURE);
         let want = feature_names(points);
@@ -391,6 +419,22 @@ impl ScoreModel {
             return Err(format!("monotone terms {:?}, expected {:?}", self.monotone, MONOTONE));
         }
         self.points = points;
+        self.by_class_recovered = [None; 3];
+        if !self.recovered.is_empty() && self.recovered_features != RECOVERED_FEATURES {
+            return Err(format!("its recovered-box features {:?} are not the ones this hlcf computes {:?}", self.recovered_features, RECOVERED_FEATURES));
+        }
+        for (k, c) in self.recovered.iter().enumerate() {
+            let class = Class::from_name(&c.class).ok_or_else(|| format!("recovered: unknown class {:?}", c.class))?;
+            if self.by_class_recovered[class.index()].replace(k).is_some() {
+                return Err(format!("recovered: class {} given twice", c.class));
+            }
+            if c.weights.len() != RECOVERED_FEATURES.len() || !c.bias.is_finite() || c.weights.iter().any(|w| !w.is_finite()) {
+                return Err(format!("recovered {}: {} finite weights expected", c.class, RECOVERED_FEATURES.len()));
+            }
+            if c.weights[..RECOVERED_MONOTONE].iter().any(|&w| w < 0.0) {
+                return Err(format!("recovered {}: the 2D-score weight must be >= 0 (monotone)", c.class));
+            }
+        }
         self.by_class = [None; 3];
         for (k, c) in self.classes.iter().enumerate() {
             let class = Class::from_name(&c.class).ok_or_else(|| format!("unknown class {:?}", c.class))?;
@@ -425,8 +469,8 @@ impl ScoreModel {
             other => return Err(err(format!("not an {FORMAT} file (format = {other:?})"))),
         }
         match table.get("version").and_then(|v| v.as_integer()) {
-            Some(v) if v == VERSION as i64 => {}
-            other => return Err(err(format!("model version {other:?} is not the version this hlcf reads ({VERSION})"))),
+            Some(v) if READABLE_VERSIONS.iter().any(|&r| r as i64 == v) => {}
+            other => return Err(err(format!("model version {other:?} is not a version this hlcf reads ({READABLE_VERSIONS:?})"))),
         }
         let mut m: ScoreModel = toml::from_str(text).map_err(|e| err(e.to_string().trim_end().to_string()))?;
         m.index().map_err(err)?;
@@ -467,18 +511,47 @@ impl ScoreModel {
         )))
     }
 
-    /// Fill `min_max` ranges the configuration leaves open from the model (so a fuse on another
-    /// split maps scores as the fit did).
-    pub fn fill_score_ranges(&self, cfg: &mut FusionConfig) {
+    /// Put the model's settings into `cfg`: its LiDAR score transform and, where the fit chose
+    /// them ([`Selection`]), its LiDAR floor and label policy. A key in `explicit` (one the user
+    /// gave) whose value differs from the model's is refused, naming both values; keys the user
+    /// left to their defaults take the model's.
+    pub fn apply_settings(&self, cfg: &mut FusionConfig, explicit: &[String]) -> Result<(), ModelError> {
         let i = &self.inputs;
-        if cfg.lidar.score_map == ScoreMap::MinMax && cfg.lidar.score_min.is_none() && cfg.lidar.score_max.is_none() {
-            cfg.lidar.score_min = i.lidar_score_min;
-            cfg.lidar.score_max = i.lidar_score_max;
+        let mut want = cfg.clone();
+        want.lidar.score_map = i.lidar_score_map;
+        want.lidar.exp_k = i.lidar_exp_k;
+        want.lidar.score_min = i.lidar_score_min;
+        want.lidar.score_max = i.lidar_score_max;
+        if let Some(s) = &self.selection {
+            want.lidar.score_thresholds = s.score_thresholds;
+            want.semantic.relabel = s.relabel;
         }
-        if cfg.rgb.score_map == ScoreMap::MinMax && cfg.rgb.score_min.is_none() && cfg.rgb.score_max.is_none() {
-            cfg.rgb.score_min = i.rgb_score_min;
-            cfg.rgb.score_max = i.rgb_score_max;
+        let opt = |v: Option<f64>| v.map_or("unset".to_string(), |v| v.to_string());
+        let map = |m: ScoreMap| toml::Value::try_from(m).map_or(format!("{m:?}"), |v| v.to_string());
+        let mut keys = vec![("lidar.score_map", map(cfg.lidar.score_map), map(want.lidar.score_map))];
+        if want.lidar.score_map == ScoreMap::Exp {
+            keys.push(("lidar.exp_k", cfg.lidar.exp_k.to_string(), want.lidar.exp_k.to_string()));
         }
+        if want.lidar.score_map == ScoreMap::MinMax {
+            keys.push(("lidar.score_min", opt(cfg.lidar.score_min), opt(want.lidar.score_min)));
+            keys.push(("lidar.score_max", opt(cfg.lidar.score_max), opt(want.lidar.score_max)));
+        }
+        keys.push((FLOOR_KEY, show_thresholds(&cfg.lidar.score_thresholds), show_thresholds(&want.lidar.score_thresholds)));
+        keys.push((LABEL_KEY, cfg.semantic.relabel.to_string(), want.semantic.relabel.to_string()));
+        let conflicts: Vec<String> = keys
+            .iter()
+            .filter(|(key, given, model)| given != model && explicit.iter().any(|k| k == key))
+            .map(|(key, given, model)| format!("{key} = {given} was given, the model was fitted with {model}"))
+            .collect();
+        if !conflicts.is_empty() {
+            return Err(ModelError(format!("the settings contradict the model's: {}", conflicts.join("; "))));
+        }
+        // exp_k means nothing to the other transforms: the user's value stays.
+        if want.lidar.score_map != ScoreMap::Exp {
+            want.lidar.exp_k = cfg.lidar.exp_k;
+        }
+        *cfg = want;
+        Ok(())
     }
 
     /// The configuration keys whose values differ from the fit's (the features would mean
@@ -509,10 +582,35 @@ impl ScoreModel {
             cmp("rgb.score_min/max", format!("{:?}", (a.rgb_score_min, a.rgb_score_max)), format!("{:?}", (b.rgb_score_min, b.rgb_score_max)));
         }
         cmp("rgb.score_thresholds", format!("{:?}", a.rgb_score_thresholds), format!("{:?}", b.rgb_score_thresholds));
+        if let Some(s) = &self.selection {
+            cmp(FLOOR_KEY, show_thresholds(&s.score_thresholds), show_thresholds(&cfg.lidar.score_thresholds));
+            cmp(LABEL_KEY, s.relabel.to_string(), cfg.semantic.relabel.to_string());
+        }
         if !cfg.modules.matching {
             out.push("modules.matching = false (the model scores matched evidence)".to_string());
         }
         out
+    }
+
+    /// Fit the recovered boxes' part on `samples` (replacing any); classes with too few rows keep
+    /// the rule-based score.
+    pub fn fit_recovered(&mut self, samples: &[RecoveredSample], opts: &FitOptions) -> Result<(), ModelError> {
+        self.recovered = fit_recovered(samples, opts)?;
+        self.recovered_features = if self.recovered.is_empty() { Vec::new() } else { RECOVERED_FEATURES.iter().map(|s| s.to_string()).collect() };
+        self.index().map_err(ModelError)
+    }
+
+    /// Whether the model scores recovered boxes of some class.
+    pub fn scores_recovered(&self) -> bool {
+        !self.recovered.is_empty()
+    }
+
+    /// The model's score of a recovered box (on the LiDAR boxes' scale), or `None` without a
+    /// model for its class (the rule-based score stays).
+    pub fn score_recovered(&self, e: &RecoveredEvidence) -> Option<f64> {
+        let c = &self.recovered[self.by_class_recovered[e.class.index()]?];
+        let z = c.bias + e.features().iter().zip(&c.weights).map(|(x, w)| x * w).sum::<f64>();
+        Some(1.0 / (1.0 + (-z).exp()))
     }
 
     /// The fused score of a box (a probability-like value in (0, 1)), or `None` when the model
@@ -529,7 +627,7 @@ impl ScoreModel {
 /// Logistic regression with the first `n_mono` coefficients >= 0 (see the module
 /// documentation). `x` is n x d row-major raw features. Returns (bias, weights on the raw
 /// features, mean log loss).
-fn fit_monotone(x: &[f64], y: &[f64], d: usize, n_mono: usize, l2: f64) -> (f64, Vec<f64>, f64) {
+pub(crate) fn fit_monotone(x: &[f64], y: &[f64], d: usize, n_mono: usize, l2: f64) -> (f64, Vec<f64>, f64) {
     let n = y.len();
     // Standardise so that the penalty and the Newton steps see comparable scales; constant
     // columns (e.g. right-view features without right detections) get weight 0.

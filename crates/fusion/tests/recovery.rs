@@ -602,3 +602,141 @@ fn kitti_000107_full_pipeline_recovers_exactly_the_removed_cars() {
         }
     }
 }
+
+/// Recovered-box rows where a box is a true positive more often the better its projections
+/// overlap the 2D boxes and the more points its box holds.
+fn recovered_population(n: usize, seed: u64) -> Vec<fusion::recovered_model::RecoveredSample> {
+    use fusion::recovered_model::{RecoveredEvidence, RecoveredSample};
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            let (il, ir): (f64, f64) = (rng.random_range(0.3..0.95), rng.random_range(0.0..0.95));
+            let box_points = rng.random_range(0..300u32);
+            let logit = 6.0 * (il * ir - 0.3) + 0.5 * (box_points as f64).ln_1p() - 2.0;
+            let tp = rng.random_bool(1.0 / (1.0 + (-logit).exp()));
+            let evidence = RecoveredEvidence {
+                class: Class::Car,
+                rgb_score: rng.random_range(0.5..3.0),
+                views_agree: true,
+                iou_left: il,
+                iou_right: ir,
+                frustum_points: box_points + rng.random_range(11..500u32),
+                box_points,
+                height_px: rng.random_range(20.0..200.0),
+                distance: rng.random_range(5.0..60.0),
+            };
+            RecoveredSample { evidence, target: if tp { 1.0 } else { 0.0 } }
+        })
+        .collect()
+}
+
+/// A score model for Cars: LiDAR part from a plain population, recovered part from
+/// [`recovered_population`].
+fn model_with_recovered_part() -> fusion::score_model::ScoreModel {
+    use fusion::score_model::{BoxEvidence, FitOptions, Sample, ScoreModel, ViewEvidence};
+    let lidar: Vec<Sample> = (0..400)
+        .map(|i| {
+            let s = (i % 97) as f64 / 97.0;
+            let e = BoxEvidence {
+                class: Class::Car,
+                score: s,
+                left: ViewEvidence { in_view: true, matched: (i % 3 == 0).then_some((Class::Car, 0.9, 0.8)) },
+                right: ViewEvidence::default(),
+                height_px: 30.0 + (i % 50) as f64,
+                distance: 10.0 + (i % 40) as f64,
+                points: None,
+            };
+            Sample { evidence: e, target: if (i * 7919) % 100 < (s * 100.0) as usize { 1.0 } else { 0.0 } }
+        })
+        .collect();
+    let ids: Vec<String> = (0..20).map(|i| format!("x{i:05}")).collect();
+    let mut m = ScoreModel::fit(&lidar, &ids, &fusion::config::FusionConfig::default(), &FitOptions::default()).unwrap();
+    m.fit_recovered(&recovered_population(3000, 5), &FitOptions::default()).unwrap();
+    m
+}
+
+#[test]
+fn the_recovered_boxes_model_learns_the_overlaps_and_points_and_survives_its_file() {
+    use fusion::recovered_model::{RecoveredEvidence, RECOVERED_FEATURES};
+    let m = model_with_recovered_part();
+    assert!(m.scores_recovered());
+    let car = &m.recovered[0];
+    let w = |name: &str| car.weights[RECOVERED_FEATURES.iter().position(|f| *f == name).unwrap()];
+    assert!(w("rgb_log_score") >= 0.0, "monotone in the 2D score");
+    assert!(w("iou_left") > 0.0 && w("iou_right") > 0.0 && w("log1p_box_points") > 0.0, "{:?}", car.weights);
+    let e = |il: f64, ir: f64, pts: u32| RecoveredEvidence {
+        class: Class::Car,
+        rgb_score: 1.5,
+        views_agree: true,
+        iou_left: il,
+        iou_right: ir,
+        frustum_points: pts + 100,
+        box_points: pts,
+        height_px: 60.0,
+        distance: 20.0,
+    };
+    let (good, bad) = (m.score_recovered(&e(0.9, 0.9, 200)).unwrap(), m.score_recovered(&e(0.35, 0.1, 3)).unwrap());
+    assert!(good > 0.5 && bad < 0.5 && (0.0..1.0).contains(&bad), "{good} {bad}");
+    assert_eq!(m.score_recovered(&RecoveredEvidence { class: Class::Pedestrian, ..e(0.9, 0.9, 200) }), None, "no Pedestrian model");
+    let back = fusion::score_model::ScoreModel::from_toml_str(&m.to_toml_string(), "m.toml").unwrap();
+    assert_eq!(back, m);
+    let bad_features = m.to_toml_string().replace("\"log1p_box_points\"", "\"box_points\"");
+    let err = fusion::score_model::ScoreModel::from_toml_str(&bad_features, "m.toml").unwrap_err().0;
+    assert!(err.contains("m.toml") && err.contains("recovered-box features"), "{err}");
+}
+
+/// The full pipeline on 000107 with a score model that has a recovered part: each recovered box
+/// scores what the model gives its evidence (on the LiDAR boxes' scale, in (0, 1)), the evidence
+/// is the recovery's own (its IoUs, more than p_min frustum points, points in the box), and
+/// without the recovered part the rule-based score stays.
+#[test]
+fn kitti_000107_recovered_boxes_are_scored_by_the_model() {
+    use fusion::config::FusionConfig;
+    use fusion::pipeline::{fit_evidence, fuse_frame, fuse_frame_scored, FrameInput, Origin};
+    let fd = frame_000107();
+    let all: Vec<usize> = (0..7).collect();
+    let (l, r, _) = dets_of(&fd.objects, &all);
+    let removed = [1usize, 3, 5];
+    let lidar: Vec<Det3d> = (0..7)
+        .filter(|i| !removed.contains(i))
+        .map(|i| Det3d { bbox: fd.objects[i].box3d, class: Class::Car, score: 0.9 })
+        .collect();
+    let input = FrameInput {
+        calib: &fd.calib,
+        left_size: fd.left_size,
+        right_size: Some(fd.right_size),
+        lidar: &lidar,
+        left: &l,
+        right: Some(&r),
+        points: Some(&fd.points),
+    };
+    let cfg = FusionConfig::default();
+    let loc = GeometricBaseline::default();
+    let m = model_with_recovered_part();
+    let ev = fit_evidence(&input, &cfg, Some((&CpuPointOps, &loc)), None);
+    assert_eq!(ev.recovered.len(), removed.len(), "the removed cars come back");
+    let rules = fuse_frame(&input, &cfg, &CpuPointOps, &loc);
+    let rule_scores: Vec<f64> = rules.dets.iter().filter(|d| d.origin == Origin::Recovered).map(|d| d.det.score).collect();
+    for ((d, e), rule) in ev.recovered.iter().zip(&rule_scores) {
+        assert!(e.frustum_points > cfg.recovery.p_min as u32 && e.box_points > 0, "{e:?}");
+        assert!(e.iou_left.max(e.iou_right) > cfg.recovery.tau_r && e.views_agree, "{e:?}");
+        assert!((e.rgb_score - 1.0 / cfg.semantic.prior).abs() < 1e-12, "both views 1.0, agreeing: 1 / prior");
+        assert!((d.score - rule).abs() < 1e-12 && (*rule - e.rgb_score * e.iou_left * e.iou_right).abs() < 1e-12, "the rule-based score");
+    }
+    let scored = fuse_frame_scored(&input, &cfg, &m, &CpuPointOps, &loc);
+    let got: Vec<f64> = scored.dets.iter().filter(|d| d.origin == Origin::Recovered).map(|d| d.det.score).collect();
+    assert_eq!(got.len(), removed.len());
+    for (g, (_, e)) in got.iter().zip(&ev.recovered) {
+        let want = m.score_recovered(e).unwrap();
+        assert_eq!(*g, want);
+        assert!(*g > 0.0 && *g < 1.0);
+    }
+    // Without the recovered part: the rule-based score.
+    let mut plain = m.clone();
+    plain.fit_recovered(&[], &fusion::score_model::FitOptions::default()).unwrap();
+    assert!(!plain.scores_recovered());
+    let out = fuse_frame_scored(&input, &cfg, &plain, &CpuPointOps, &loc);
+    let kept: Vec<f64> = out.dets.iter().filter(|d| d.origin == Origin::Recovered).map(|d| d.det.score).collect();
+    assert_eq!(kept, rule_scores);
+}

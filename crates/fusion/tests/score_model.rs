@@ -130,7 +130,7 @@ fn model_file_round_trips_and_refuses_what_it_cannot_use() {
         assert!(err.contains(&path.display().to_string()), "names the file: {err}");
         assert!(err.contains(what), "{what}: {err}");
     };
-    refuse(text.replace("version = 1", "version = 2"), "version");
+    refuse(text.replace("version = 2", "version = 7"), "version");
     refuse(text.replace("format = \"hlcf-score-model\"", "format = \"other\""), "not an hlcf-score-model file");
     refuse(text.replace("\"left_iou\"", "\"left_giou\""), "feature set");
     refuse(text.replacen("\"distance\",", "", 1), "feature set");
@@ -289,4 +289,130 @@ fn points_inside_the_boxes_reach_the_evidence_and_a_points_model() {
     // Without the count the model would score the box lower (log1p(25) x a positive weight).
     let without = m.score(&BoxEvidence { points: Some(0), ..ev[0].1 }).unwrap();
     assert!(want > without);
+}
+
+/// A selection of one class (Car) whose chosen candidate is `exp (k 13)`, floor 0, keep labels.
+fn selection() -> fusion::selection::Selection {
+    use fusion::selection::{CandidateRecord, Selection, CRITERION};
+    let input = vec![80.0; 9];
+    let cand = |name: &str, map, k, floor: [f64; 3], relabel, ap: f64| {
+        let mut c = CandidateRecord {
+            name: name.to_string(),
+            score_map: map,
+            exp_k: k,
+            score_min: None,
+            score_max: None,
+            score_thresholds: floor,
+            relabel,
+            ap: vec![ap; 9],
+            mean: 0.0,
+            worst_vs_input: 0.0,
+            holds: false,
+        };
+        c.score_against(&input);
+        c
+    };
+    let candidates = vec![
+        cand("as_is, release floor, relabel", fusion::config::ScoreMap::AsIs, 10.0, [0.2, 0.3, 0.3], true, 79.0),
+        cand("exp (k 13), floor 0, keep labels", fusion::config::ScoreMap::Exp, 13.0, [0.0; 3], false, 81.0),
+    ];
+    let (chosen, reason) = Selection::choose(&candidates).unwrap();
+    Selection {
+        folds: 5,
+        seed: 15,
+        frames: 50,
+        criterion: CRITERION.to_string(),
+        classes: vec!["Car".to_string()],
+        lidar_input: input,
+        score_thresholds: candidates[chosen].score_thresholds,
+        relabel: candidates[chosen].relabel,
+        candidates,
+        chosen,
+        reason,
+        pinned: Vec::new(),
+        skipped: Vec::new(),
+    }
+}
+
+#[test]
+fn the_best_candidate_that_holds_is_chosen_else_the_one_that_loses_least() {
+    use fusion::selection::Selection;
+    let mut s = selection();
+    assert_eq!(s.chosen, 1, "the only candidate at or above the LiDAR input");
+    assert!(s.candidates[1].holds && !s.candidates[0].holds);
+    // A better mean that loses one entry by more than the tolerance does not win.
+    s.candidates[0].ap = vec![90.0; 9];
+    s.candidates[0].ap[4] = 79.9;
+    s.candidates[0].score_against(&s.lidar_input);
+    assert!(s.candidates[0].mean > s.candidates[1].mean && !s.candidates[0].holds);
+    assert_eq!(Selection::choose(&s.candidates).unwrap().0, 1);
+    // Within the tolerance it holds, and its mean wins.
+    s.candidates[0].ap[4] = 79.96;
+    s.candidates[0].score_against(&s.lidar_input);
+    assert_eq!(Selection::choose(&s.candidates).unwrap().0, 0);
+    // None holds: the one whose worst entry loses least.
+    s.candidates[0].ap[4] = 70.0;
+    s.candidates[0].score_against(&s.lidar_input);
+    s.candidates[1].ap[0] = 75.0;
+    s.candidates[1].score_against(&s.lidar_input);
+    let (k, why) = Selection::choose(&s.candidates).unwrap();
+    assert_eq!(k, 1, "-5 beats -10");
+    assert!(why.contains("no candidate holds"), "{why}");
+    assert!(Selection::choose(&[]).is_none());
+}
+
+#[test]
+fn fuse_takes_the_models_settings_and_refuses_a_given_key_that_contradicts_them() {
+    let mut fit_cfg = FusionConfig::default();
+    fit_cfg.set("lidar.score_map=exp").unwrap();
+    fit_cfg.set("lidar.exp_k=13").unwrap();
+    fit_cfg.set("lidar.score_thresholds=[0,0,0]").unwrap();
+    fit_cfg.semantic.relabel = false;
+    let mut m = ScoreModel::fit(&population(5000, 4), &ids(50), &fit_cfg, &FitOptions::default()).unwrap();
+    m.selection = Some(selection());
+    // The record survives the file, and the table names the choice.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.toml");
+    std::fs::write(&path, m.to_toml_string()).unwrap();
+    let back = ScoreModel::from_file(&path).unwrap();
+    assert_eq!(back, m);
+    let table = back.selection.as_ref().unwrap().table();
+    assert!(table.contains("* exp (k 13), floor 0, keep labels") && table.contains("LiDAR input"), "{table}");
+
+    // Nothing given: the defaults give way to the model's settings.
+    let mut cfg = FusionConfig::default();
+    m.apply_settings(&mut cfg, &[]).unwrap();
+    assert_eq!(cfg, fit_cfg);
+    assert!(m.config_mismatch(&cfg).is_empty());
+    // A given key with the model's value is fine; one with another value is refused, both named.
+    let mut cfg = FusionConfig::default();
+    cfg.semantic.relabel = false;
+    m.apply_settings(&mut cfg, &["semantic.relabel".to_string()]).unwrap();
+    for (set, key, given, fitted) in [
+        ("lidar.score_map=as_is", "lidar.score_map", "\"as_is\"", "\"exp\""),
+        ("lidar.exp_k=10", "lidar.exp_k", "10", "13"),
+        ("lidar.score_thresholds=[0.2,0.3,0.3]", "lidar.score_thresholds", "[0.2, 0.3, 0.3]", "[0, 0, 0]"),
+        ("semantic.relabel=true", "semantic.relabel", "true", "false"),
+    ] {
+        let mut cfg = FusionConfig::default();
+        cfg.set(set).unwrap();
+        if key == "lidar.exp_k" {
+            cfg.set("lidar.score_map=exp").unwrap();
+        }
+        let err = m.apply_settings(&mut cfg, &[key.to_string()]).unwrap_err().0;
+        assert!(err.contains(&format!("{key} = {given} was given")) && err.contains(&format!("fitted with {fitted}")), "{set}: {err}");
+    }
+    // Under settings the fit did not choose, the mismatch check still refuses.
+    let mut cfg = FusionConfig::default();
+    cfg.set("matching.tau_b=0.6").unwrap();
+    m.apply_settings(&mut cfg, &["matching.tau_b".to_string()]).unwrap();
+    assert!(m.config_mismatch(&cfg).iter().any(|d| d.starts_with("matching.tau_b")));
+}
+
+#[test]
+fn the_keys_a_user_gave_are_told_from_the_defaults() {
+    let text = "[matching]\ntau_b = 0.6\n[lidar]\nscore_map = \"exp\"\n";
+    let keys = fusion::config::given_keys(Some(text), &["semantic.relabel=false".to_string(), " lidar.exp_k = 5".to_string()]);
+    assert_eq!(keys, ["lidar.exp_k", "lidar.score_map", "matching.tau_b", "semantic.relabel"]);
+    assert!(fusion::config::given_keys(None, &[]).is_empty());
 }

@@ -27,6 +27,16 @@ pub fn fusion_config(file: Option<&Path>, paper: bool, set: &[String]) -> Result
     Ok(cfg)
 }
 
+/// The configuration keys the user gave (in the `--config` file or by `--set`), not left to the
+/// defaults.
+pub fn given_keys(file: Option<&Path>, set: &[String]) -> Result<Vec<String>> {
+    let text = match file {
+        Some(p) => Some(std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", p.display()))?),
+        None => None,
+    };
+    Ok(fusion::config::given_keys(text.as_deref(), set))
+}
+
 /// 2D detections of one view: a folder of per-frame files, or all frames read from one file.
 pub enum Rgb {
     Dir(PathBuf),

@@ -9,7 +9,8 @@
 //! - [`inputs`]: any detector's result files as the fusion's input, and the fusion config.
 //! - [`fuser`]: the fusion of one frame, whatever produced its detections.
 //! - [`networks`], [`detect`]: the networks loaded once, and `detect`'s frame and loop.
-//! - [`fuse`]: `fuse`'s loop over a split of result files; [`fit`]: `fuse-fit`'s training rows.
+//! - [`fuse`]: `fuse`'s loop over a split of result files; [`fit`]: `fuse-fit`'s split in memory,
+//!   its training rows and the cross-validated choice of the fusion's settings.
 //! - [`draw`]: pictures of a frame and of a training run; [`gpu_check`]: each network on the GPU
 //!   against the CPU engine.
 //! - [`batch`]: splits, shards, the progress bar and per-frame failures; [`stats`]: stage times

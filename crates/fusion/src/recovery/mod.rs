@@ -99,6 +99,8 @@ pub struct RecoveryLink {
     /// IoU of the box's unclamped projection with the original 2D box of each view.
     pub iou_left: f64,
     pub iou_right: f64,
+    /// Points in the stereo frustum the box was localized from.
+    pub frustum_points: usize,
 }
 
 pub struct RecoveryOutput {
@@ -183,7 +185,7 @@ pub fn recover(input: &RecoveryInput, cfg: &RecoveryConfig, ops: &dyn PointOps, 
             yaw,
             calib: input.calib,
         });
-        meta.push((n, m, class, s_rgb));
+        meta.push((n, m, class, s_rgb, idx.len()));
     }
     stats.frustums_kept = frustums.len();
 
@@ -204,7 +206,7 @@ pub fn recover(input: &RecoveryInput, cfg: &RecoveryConfig, ops: &dyn PointOps, 
     };
     let mut dets = Vec::new();
     let mut links = Vec::new();
-    for ((fr, b), &(n, m, class, s_rgb)) in frustums.iter().zip(boxes).zip(&meta) {
+    for ((fr, b), &(n, m, class, s_rgb, frustum_points)) in frustums.iter().zip(boxes).zip(&meta) {
         let Some(b) = b.filter(|b| b.is_finite()) else { continue };
         let b = frustum::from_frustum_frame(&b, fr.yaw);
         let sizes = cfg.clamp_projection.then_some((input.left_size, input.right_size));
@@ -213,7 +215,7 @@ pub fn recover(input: &RecoveryInput, cfg: &RecoveryConfig, ops: &dyn PointOps, 
             continue;
         }
         dets.push(Det3d { bbox: b, class, score: score::final_score(s_rgb, iou_left, iou_right) });
-        links.push(RecoveryLink { left: n, right: m, iou_left, iou_right });
+        links.push(RecoveryLink { left: n, right: m, iou_left, iou_right, frustum_points });
     }
     stats.recovered = dets.len();
     RecoveryOutput { dets, stats, links }

@@ -1,5 +1,5 @@
-//! The DEV frames with real published detections, read for the score model's cross-validation
-//! (tests/score_model_dev.rs) and benchmark (benches/score_model.rs).
+//! The DEV frames with real published detections, read for the score model's benchmark
+//! (benches/score_model.rs).
 //!
 //! Pairs: hxb_car_3d (probability scores) and pointgnn_car_3d (`lidar.score_map = exp`), each
 //! with cascade_rcnn_car_2d and Frustum PointNets' 2D set; left view only (no right-image
