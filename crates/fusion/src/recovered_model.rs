@@ -9,7 +9,7 @@
 //! localizer's box explains the frustum), the left 2D box's height and the distance. The first
 //! term (the fused 2D score) has a coefficient >= 0, as the LiDAR score's does for LiDAR boxes.
 
-use crate::score_model::{fit_monotone, ClassModel, FitOptions, ModelError};
+use crate::score_model::{fit_per_class, ClassModel, FitOptions, ModelError};
 use geometry::Class;
 
 /// The features, in order.
@@ -66,25 +66,6 @@ pub struct RecoveredSample {
 /// Per class with enough rows (`opts.min_samples`, `opts.min_positive`), its model; classes with
 /// fewer keep the rule-based score. No class may be fitted (then the list is empty).
 pub fn fit_recovered(samples: &[RecoveredSample], opts: &FitOptions) -> Result<Vec<ClassModel>, ModelError> {
-    let d = RECOVERED_FEATURES.len();
-    let mut out = Vec::new();
-    for class in Class::ALL {
-        let rows: Vec<&RecoveredSample> = samples.iter().filter(|s| s.evidence.class == class).collect();
-        let positive: f64 = rows.iter().map(|s| s.target).sum();
-        if rows.len() < opts.min_samples || positive < opts.min_positive {
-            continue;
-        }
-        let mut x = Vec::with_capacity(rows.len() * d);
-        let mut y = Vec::with_capacity(rows.len());
-        for s in &rows {
-            if !(0.0..=1.0).contains(&s.target) {
-                return Err(ModelError(format!("fit: recovered-box target {} outside [0, 1]", s.target)));
-            }
-            x.extend_from_slice(&s.evidence.features());
-            y.push(s.target);
-        }
-        let (bias, weights, loss) = fit_monotone(&x, &y, d, RECOVERED_MONOTONE, opts.l2);
-        out.push(ClassModel { class: class.name().to_string(), bias, weights, samples: rows.len(), positive, mean_log_loss: loss });
-    }
-    Ok(out)
+    let rows: Vec<(Class, f64, Vec<f64>)> = samples.iter().map(|s| (s.evidence.class, s.target, s.evidence.features().to_vec())).collect();
+    fit_per_class(&rows, RECOVERED_FEATURES.len(), RECOVERED_MONOTONE, opts)
 }

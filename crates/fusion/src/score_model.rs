@@ -338,38 +338,15 @@ impl ScoreModel {
     /// Fit on `samples`, drawn from the frames `fit_frames` under the configuration `cfg`.
     pub fn fit(samples: &[Sample], fit_frames: &[String], cfg: &FusionConfig, opts: &FitOptions) -> Result<ScoreModel, ModelError> {
         let names = feature_names(opts.points);
-        let d = names.len();
-        let mut classes = Vec::new();
-        let mut row = Vec::with_capacity(d);
-        for class in Class::ALL {
-            let rows: Vec<&Sample> = samples.iter().filter(|s| s.evidence.class == class).collect();
-            let positive: f64 = rows.iter().map(|s| s.target).sum();
-            if rows.len() < opts.min_samples || positive < opts.min_positive {
-                continue;
-            }
-            let mut x = Vec::with_capacity(rows.len() * d);
-            let mut y = Vec::with_capacity(rows.len());
-            for s in &rows {
-                if !(0.0..=1.0).contains(&s.target) {
-                    return Err(ModelError(format!("fit: target {} outside [0, 1]", s.target)));
-                }
+        let rows: Vec<(Class, f64, Vec<f64>)> = samples
+            .iter()
+            .map(|s| {
+                let mut row = Vec::with_capacity(names.len());
                 s.evidence.features_into(opts.points, &mut row);
-                if row.iter().any(|v| !v.is_finite()) {
-                    return Err(ModelError(format!("fit: a {class} box has non-finite features {row:?}")));
-                }
-                x.extend_from_slice(&row);
-                y.push(s.target);
-            }
-            let (bias, weights, loss) = fit_monotone(&x, &y, d, MONOTONE.len(), opts.l2);
-            classes.push(ClassModel {
-                class: class.name().to_string(),
-                bias,
-                weights,
-                samples: rows.len(),
-                positive,
-                mean_log_loss: loss,
-            });
-        }
+                (s.evidence.class, s.target, row)
+            })
+            .collect();
+        let classes = fit_per_class(&rows, names.len(), MONOTONE.len(), opts)?;
         if classes.is_empty() {
             return Err(ModelError(format!(
                 "fit: no class has {} boxes and {} true positives to fit on",
@@ -624,10 +601,39 @@ impl ScoreModel {
     }
 }
 
+/// One model per class of `rows` (class, target in [0, 1], features of length `d`) with at least
+/// `opts.min_samples` rows and `opts.min_positive` target mass, the first `n_mono` coefficients
+/// >= 0; classes with fewer get none.
+pub(crate) fn fit_per_class(rows: &[(Class, f64, Vec<f64>)], d: usize, n_mono: usize, opts: &FitOptions) -> Result<Vec<ClassModel>, ModelError> {
+    let mut classes = Vec::new();
+    for class in Class::ALL {
+        let mine: Vec<&(Class, f64, Vec<f64>)> = rows.iter().filter(|r| r.0 == class).collect();
+        let positive: f64 = mine.iter().map(|r| r.1).sum();
+        if mine.len() < opts.min_samples || positive < opts.min_positive {
+            continue;
+        }
+        let mut x = Vec::with_capacity(mine.len() * d);
+        let mut y = Vec::with_capacity(mine.len());
+        for (_, t, row) in &mine {
+            if !(0.0..=1.0).contains(t) {
+                return Err(ModelError(format!("fit: target {t} outside [0, 1]")));
+            }
+            if row.len() != d || row.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError(format!("fit: a {class} box has non-finite features {row:?}")));
+            }
+            x.extend_from_slice(row);
+            y.push(*t);
+        }
+        let (bias, weights, loss) = fit_monotone(&x, &y, d, n_mono, opts.l2);
+        classes.push(ClassModel { class: class.name().to_string(), bias, weights, samples: mine.len(), positive, mean_log_loss: loss });
+    }
+    Ok(classes)
+}
+
 /// Logistic regression with the first `n_mono` coefficients >= 0 (see the module
 /// documentation). `x` is n x d row-major raw features. Returns (bias, weights on the raw
 /// features, mean log loss).
-pub(crate) fn fit_monotone(x: &[f64], y: &[f64], d: usize, n_mono: usize, l2: f64) -> (f64, Vec<f64>, f64) {
+fn fit_monotone(x: &[f64], y: &[f64], d: usize, n_mono: usize, l2: f64) -> (f64, Vec<f64>, f64) {
     let n = y.len();
     // Standardise so that the penalty and the Newton steps see comparable scales; constant
     // columns (e.g. right-view features without right detections) get weight 0.
