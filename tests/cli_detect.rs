@@ -129,7 +129,8 @@ fn detect_gives_the_files_of_lidar_rgb_and_fuse() {
 }
 
 /// `hlcf bench` counts each stage's reads of device memory (every one a synchronisation with the
-/// GPU) and prints them on a GPU; on the CPU engine nothing is read from a device.
+/// GPU) and prints them on a GPU; on the CPU engine nothing is read from a device. The counts of
+/// the networks are held: each is a synchronisation a frame waits on.
 #[test]
 fn bench_counts_the_device_reads() {
     let d = tempfile::tempdir().unwrap();
@@ -151,10 +152,12 @@ fn bench_counts_the_device_reads() {
     }
     let (table, gpu) = bench("gpu", &d.path().join("gpu.json"));
     assert!(table.contains("device reads / frame"), "{table}");
-    for stage in ["lidar", "rgb_both_views"] {
-        let n = gpu["stages"][stage]["device_reads_per_frame"].as_f64().unwrap();
-        assert!(n >= 1.0 && n.fract() == 0.0, "{stage}: {n} reads a frame ({gpu})");
-    }
+    // PointPillars: the head's three maps in one read. Faster R-CNN, both views as one batch:
+    // every RPN level of both in one read, then per view the RoI head's two outputs in one
+    // (both suppressions on the host)
+    let reads = |stage: &str| gpu["stages"][stage]["device_reads_per_frame"].as_f64().unwrap();
+    assert_eq!(reads("lidar"), 1.0, "{gpu}");
+    assert_eq!(reads("rgb_both_views"), 3.0, "{gpu}");
 }
 
 /// Monocular data (a root without image_3/, as many users download KITTI): `detect` runs the left

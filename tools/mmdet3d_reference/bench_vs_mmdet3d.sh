@@ -5,7 +5,8 @@
 # machine (this VM's speed drifts by tens of percent over minutes); then hlcf's Burn engines
 # (flex, wgpu) once. Prints every report, the ratio per round and the median ratio.
 # Maintainer-only (needs the venv of README.md).
-#   HLCF_PP_ROUNDS (default 3), HLCF_PP_BENCH_RUNS (default 5), HLCF_PP_FULL, HLCF_MM_PYTHON
+#   HLCF_PP_ROUNDS (default 3), HLCF_PP_BENCH_RUNS (default 5), HLCF_PP_FULL, HLCF_MM_PYTHON,
+#   HLCF_PP_HOST_ONLY=1 (skip the Burn engines)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 FULL=${HLCF_PP_FULL:-/work/pp_full}
@@ -13,12 +14,14 @@ PY=${HLCF_MM_PYTHON:-/work/venv-mm/bin/python}
 RUNS=${HLCF_PP_BENCH_RUNS:-5}
 ROUNDS=${HLCF_PP_ROUNDS:-3}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-/var/cache/hlcf/target}
-cargo run --release -q -p hlcf-weights-convert -- --model pointpillars-kitti-3class \
+# --workspace, never -p: a single package resolves other features and rebuilds the world
+cargo build --release -q --workspace --bins
+"$CARGO_TARGET_DIR/release/weights_convert" --model pointpillars-kitti-3class \
     "$FULL/full.pth" "$FULL/full.safetensors" >/dev/null
-cargo bench -q -p hlcf-models --bench pointpillars --no-run 2>/dev/null
+cargo bench -q --workspace --bench pointpillars --no-run 2>/dev/null
 hlcf() {
     HLCF_PP_WEIGHTS="$FULL/full.safetensors" HLCF_PP_BENCH_RUNS="$RUNS" HLCF_PP_BENCH_ENGINES="$1" \
-        cargo bench -q -p hlcf-models --bench pointpillars 2>/dev/null | grep -v '^PointPillars'
+        cargo bench -q --workspace --bench pointpillars 2>/dev/null | grep -v '^PointPillars'
 }
 log=$(mktemp)
 for r in $(seq "$ROUNDS"); do
@@ -26,7 +29,7 @@ for r in $(seq "$ROUNDS"); do
         --runs "$RUNS" --full-out "$FULL" 2>/dev/null | tail -1)" | tee -a "$log"
     hlcf host | tee -a "$log"
 done
-hlcf flex,wgpu | tee -a "$log"
+[ -n "${HLCF_PP_HOST_ONLY:-}" ] || hlcf flex,wgpu | tee -a "$log"
 python3 - "$log" <<'PY'
 import json, re, statistics, sys
 mm, eng = [], {}

@@ -14,6 +14,7 @@ use burn::nn::conv::ConvTranspose2d;
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+pub mod sparse;
 mod winograd;
 
 /// Maps of earlier layers and frames, reused by dims: fresh pages (and their zeroing) cost about
@@ -302,6 +303,10 @@ impl HostConv {
         if self.stride == 1 { (x.h, x.w) } else { ((x.h - 1) / 2 + 1, (x.w - 1) / 2 + 1) }
     }
 
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
     /// Multiply-adds of one forward on `x` (for GFLOP/s figures).
     pub fn macs(&self, x: &Padded) -> u64 {
         let (h, w) = self.out_size(x);
@@ -347,8 +352,6 @@ impl HostConv {
             let row = out.wp() * cout;
             let rows_per_task = (2 * TASK_ROWS / wo).min(ho.div_ceil(4 * rayon::current_num_threads())).max(1);
             let kk = k * k * cin;
-            let (s, p) = (self.stride as isize, (k / 2) as isize);
-            let (h, w) = (x.h as isize, x.w as isize);
             out.data[row..row * (ho + 1)].par_chunks_mut(row * rows_per_task).enumerate().for_each(|(t, dst)| {
                 let n = dst.len() / row;
                 let m = n * wo;
@@ -357,30 +360,9 @@ impl HostConv {
                 col.resize(m * kk, 0.0);
                 res.resize(m * cout, 0.0);
                 for r in 0..n {
-                    let yo = (t * rows_per_task + r) as isize;
-                    for xo in 0..wo as isize {
-                        let c = &mut col[(r as usize * wo + xo as usize) * kk..][..kk];
-                        let x0 = s * xo - p;
-                        for dy in 0..k as isize {
-                            let y = s * yo + dy - p;
-                            let run = &mut c[dy as usize * k * cin..(dy as usize + 1) * k * cin];
-                            // rows -1 and h, columns -1 and w are the zero border
-                            if (-1..=h).contains(&y) && x0 >= -1 && x0 + k as isize - 1 <= w {
-                                let src = x.at_signed(y, x0);
-                                run.copy_from_slice(&x.data[src..src + k * cin]);
-                            } else {
-                                for dx in 0..k as isize {
-                                    let xx = x0 + dx;
-                                    let d = &mut run[dx as usize * cin..(dx as usize + 1) * cin];
-                                    if (0..h).contains(&y) && (0..w).contains(&xx) {
-                                        let src = x.at(y as usize, xx as usize);
-                                        d.copy_from_slice(&x.data[src..src + cin]);
-                                    } else {
-                                        d.fill(0.0);
-                                    }
-                                }
-                            }
-                        }
+                    let yo = t * rows_per_task + r;
+                    for xo in 0..wo {
+                        self.gather(x, (yo, xo), &mut col[(r * wo + xo) * kk..][..kk]);
                     }
                 }
                 matmul((m, cout, kk), &mut res, View::rows(0, cout), false, &col, View::rows(0, kk), &self.w, View::rows(0, cout), Parallelism::None);
@@ -395,6 +377,37 @@ impl HostConv {
             });
         }
         out
+    }
+}
+
+impl HostConv {
+    /// The im2col row of output pixel (yo, xo): its k x k input pixels' channels, (dy, dx, ci),
+    /// zeros outside the map.
+    fn gather(&self, x: &Padded, (yo, xo): (usize, usize), c: &mut [f32]) {
+        let (k, cin) = (self.k, self.cin);
+        let (s, p) = (self.stride as isize, (k / 2) as isize);
+        let (h, w) = (x.h as isize, x.w as isize);
+        let x0 = s * xo as isize - p;
+        for dy in 0..k as isize {
+            let y = s * yo as isize + dy - p;
+            let run = &mut c[dy as usize * k * cin..(dy as usize + 1) * k * cin];
+            // rows -1 and h, columns -1 and w are the zero border
+            if (-1..=h).contains(&y) && x0 >= -1 && x0 + k as isize - 1 <= w {
+                let src = x.at_signed(y, x0);
+                run.copy_from_slice(&x.data[src..src + k * cin]);
+            } else {
+                for dx in 0..k as isize {
+                    let xx = x0 + dx;
+                    let d = &mut run[dx as usize * cin..(dx as usize + 1) * cin];
+                    if (0..h).contains(&y) && (0..w).contains(&xx) {
+                        let src = x.at(y as usize, xx as usize);
+                        d.copy_from_slice(&x.data[src..src + cin]);
+                    } else {
+                        d.fill(0.0);
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -518,6 +531,11 @@ impl HostUp {
         Ok(HostUp { w, b: f.bias.clone(), cin, cout, s })
     }
 
+    /// Multiply-adds of one forward on `x`.
+    pub fn macs(&self, x: &Padded) -> u64 {
+        (x.h * x.w * self.s * self.s * self.cin * self.cout) as u64
+    }
+
     /// Write relu(deconv(x)) into channels [off, off + cout) of the neck map [hn, wn, ctot];
     /// `tmp` is scratch space (any contents: the product overwrites it).
     pub fn forward(&self, x: &Padded, neck: &mut [f32], wn: usize, ctot: usize, off: usize, tmp: &mut Vec<f32>) {
@@ -539,6 +557,34 @@ impl HostUp {
                     }
                 }
             }
+        });
+    }
+}
+
+impl HostUp {
+    /// [`HostUp::forward`] on a span of input pixels per input row (`spans[y]`: columns
+    /// `a..=b`, or `None`): their s x s output pixels are written, the rest of `neck` is left as
+    /// it is. Rows in parallel, each one product straight from the map (no gather).
+    pub fn forward_spans(&self, x: &Padded, spans: &[Option<(usize, usize)>], neck: &mut [f32], (wn, ctot, off): (usize, usize, usize)) {
+        assert_eq!(x.c, self.cin, "host engine: deconv input channels");
+        assert_eq!(spans.len(), x.h, "host engine: one span per input row");
+        let (s, cout, n) = (self.s, self.cout, self.s * self.s * self.cout);
+        neck.par_chunks_mut(s * wn * ctot).zip(spans).enumerate().for_each(|(y, (dst, span))| {
+            let Some((a, b)) = *span else { return };
+            let m = b + 1 - a;
+            let (mut tmp, res) = TASK_BLOCKS.take();
+            tmp.resize(m * n, 0.0);
+            matmul((m, n, self.cin), &mut tmp, View::rows(0, n), false, &x.data, View::rows(x.at(y, a), self.cin), &self.w, View::rows(0, n), Parallelism::None);
+            for (k, xx) in (a..=b).enumerate() {
+                let src_px = &tmp[k * n..][..n];
+                for i in 0..s {
+                    for j in 0..s {
+                        let at = (i * wn + xx * s + j) * ctot + off;
+                        bias_relu(&mut dst[at..at + cout], &src_px[(i * s + j) * cout..][..cout], &self.b);
+                    }
+                }
+            }
+            TASK_BLOCKS.set((tmp, res));
         });
     }
 }

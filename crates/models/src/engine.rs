@@ -25,3 +25,25 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, Error> {
         .try_into_vec::<f32>()
         .map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))
 }
+
+/// Several float tensors' values on the host with ONE read of device memory: flattened and
+/// concatenated on their device, read, then split (each read from a GPU is a synchronisation,
+/// so outputs needed together come back together).
+pub fn to_vecs<const D: usize>(ts: Vec<Tensor<D>>) -> Result<Vec<Vec<f32>>, Error> {
+    let lens: Vec<usize> = ts.iter().map(|t| t.dims().iter().product()).collect();
+    let flat: Vec<Tensor<1>> = ts.into_iter().zip(&lens).filter(|(_, &n)| n > 0).map(|(t, &n)| t.reshape([n])).collect();
+    let mut all = match flat.len() {
+        0 => Vec::new(),
+        1 => to_vec(flat.into_iter().next().expect("one tensor"))?,
+        _ => to_vec(Tensor::cat(flat, 0))?,
+    };
+    if all.len() != lens.iter().sum::<usize>() {
+        return Err(Error::Backend(format!("reading tensors back: {} values for {}", all.len(), lens.iter().sum::<usize>())));
+    }
+    let mut out = Vec::with_capacity(lens.len());
+    for &n in lens.iter().rev() {
+        out.push(all.split_off(all.len() - n));
+    }
+    out.reverse();
+    Ok(out)
+}

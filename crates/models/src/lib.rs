@@ -24,7 +24,7 @@ mod simd;
 pub mod weights;
 
 pub use device::{burn_device_on, guarded, in_guarded_stage};
-pub use engine::{to_vec, Engine};
+pub use engine::{to_vec, to_vecs, Engine};
 pub use pointpillars::{PointPillars, PointPillarsConfig};
 
 use std::path::Path;

@@ -201,42 +201,6 @@ fn tiny_parity_wgpu() {
     run(&f, &dev, Engine::Burn, "wgpu");
 }
 
-/// NMS and soft-NMS with the IoU matrix computed by Burn ops on the device agree with their
-/// host twin (overlaps computed in the loop) on mmdet's 1000 proposals, in 3 groups.
-fn nms_twins_agree(dev: &Device, name: &str) {
-    use models::faster_rcnn::boxes::{iou_matrix_burn, shifted_for_groups, suppress, Overlaps};
-    let f = fixture();
-    let rp = boxes(&f.io["proposals"].to_f32());
-    let rs = f.io["proposal_scores"].to_f32();
-    let groups: Vec<usize> = (0..rp.len()).map(|i| i % 3).collect();
-    let shifted = shifted_for_groups(&rp, &groups);
-    let m = iou_matrix_burn(&shifted, dev).expect("IoU matrix");
-    let mut worst = 0.0f32;
-    for cfg in [r#"{"type": "nms", "iou_threshold": 0.5}"#, r#"{"type": "soft_nms", "iou_threshold": 0.3}"#, r#"{"type": "soft_nms", "iou_threshold": 0.7}"#] {
-        let cfg: models::faster_rcnn::config::NmsConfig = serde_json::from_str(cfg).unwrap();
-        let host = suppress(&shifted, &rs, &cfg, &Overlaps::Host);
-        let device = suppress(&shifted, &rs, &cfg, &Overlaps::Matrix(&m));
-        let hi: Vec<usize> = host.iter().map(|h| h.0).collect();
-        let di: Vec<usize> = device.iter().map(|d| d.0).collect();
-        assert_eq!(hi, di, "{name}: {} {}: kept boxes differ", cfg.kind, cfg.iou_threshold);
-        for (h, d) in host.iter().zip(&device) {
-            worst = worst.max((h.1 - d.1).abs());
-        }
-        eprintln!("{name}: {} {}: {} boxes kept, the same", cfg.kind, cfg.iou_threshold, hi.len());
-    }
-    assert!(worst <= 1e-6, "{name}: decayed scores differ by {worst}");
-}
-
-#[test]
-fn nms_twins_agree_flex() {
-    nms_twins_agree(&Device::flex(), "flex");
-}
-
-#[test]
-fn nms_twins_agree_wgpu() {
-    let Some(dev) = common::wgpu_device() else { return };
-    nms_twins_agree(&dev, "wgpu");
-}
 
 /// Our resize equals mmcv's (cv2 bilinear, 8 bits) on the crop the fixture model saw, and at
 /// the release's scale on the real 1242x375 image_2 and image_3 of 000107 (every 4th row).
@@ -384,11 +348,21 @@ fn pair_as_one_batch(dev: &Device, engine: Engine, name: &str) {
             assert_eq!(format!("{got:?}"), format!("{want:?}"), "{name}: side by side differs from alone");
         }
         assert_eq!(got.len(), want.len(), "{name}");
+        // each detection has its twin among the lone run's: the same label, score and box within
+        // rounding (two scores apart by less than rounding may come out in either order)
+        // (coordinates, not IoU: the tiny model clips some boxes to zero height)
+        let mut used = vec![false; want.len()];
+        for g in &got {
+            let twin = want.iter().enumerate().position(|(j, w)| {
+                let d = (0..4).map(|k| (g.bbox[k] - w.bbox[k]).abs()).fold(0.0f32, f32::max);
+                !used[j] && g.label == w.label && (g.score - w.score).abs() < 1e-4 && d < 0.05
+            });
+            let Some(j) = twin else { panic!("{name}: {g:?} has no twin in {want:?}") };
+            used[j] = true;
+        }
+        // and the order is the lone run's but for such near ties
         for (g, w) in got.iter().zip(&want) {
-            assert_eq!(g.label, w.label, "{name}");
-            // (coordinates, not IoU: the tiny model clips some boxes to zero height)
-            let d = (0..4).map(|k| (g.bbox[k] - w.bbox[k]).abs()).fold(0.0f32, f32::max);
-            assert!((g.score - w.score).abs() < 1e-4 && d < 0.05, "{name}: {g:?} vs {w:?}");
+            assert!((g.score - w.score).abs() < 1e-4, "{name}: {g:?} vs {w:?}");
         }
     }
     // an image that cannot be taken fails alone

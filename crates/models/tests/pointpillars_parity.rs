@@ -248,6 +248,34 @@ fn the_executors_agree_on_every_stage() {
     }
 }
 
+/// The CPU engine's sparse backbone (its default) against its dense one on the fixture's real
+/// points: every stage equal within the parity tolerance (rounding apart), and the sparse path
+/// skipped part of the work (the fixture's frame leaves most of its 64 x 64 canvas empty).
+#[test]
+fn the_sparse_backbone_equals_the_dense_one() {
+    let Some(f) = tiny() else { return };
+    let points: Vec<[f32; 4]> = f.io["points"].to_f32().chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+    let mut m = PointPillars::load(f.cfg.clone(), &f.weights, &Device::flex()).unwrap();
+    let vox = m.voxelize(&points);
+    let (sparse, profile) = m.run_profiled(&vox).unwrap().expect("the CPU engine");
+    let sparse_all = m.forward_all(&vox).unwrap();
+    m.set_sparse_backbone(false);
+    let dense = m.run(&vox).unwrap();
+    let dense_all = m.forward_all(&vox).unwrap();
+    for (i, (g, w)) in sparse_all.backbone_out.into_iter().zip(dense_all.backbone_out).enumerate() {
+        let (rel, _) = rel_err(&to_vec(g).unwrap(), &to_vec(w).unwrap());
+        assert!(rel <= 1e-5, "backbone_out_{i}: sparse vs dense relative error {rel:.3e}");
+    }
+    for (name, g, w) in [("cls_score", &sparse.cls_score, &dense.cls_score), ("bbox_pred", &sparse.bbox_pred, &dense.bbox_pred), ("dir_cls_pred", &sparse.dir_cls_pred, &dense.dir_cls_pred)] {
+        let (rel, _) = rel_err(g, w);
+        assert!(rel <= 1e-5, "{name}: sparse vs dense relative error {rel:.3e}");
+    }
+    assert_eq!(m.postprocess(&sparse).len(), m.postprocess(&dense).len());
+    // The fixture's 64 x 64 canvas fills up by the second block; its first convs skip most of it.
+    let computed: f64 = profile.convs.iter().map(|c| c.computed * c.dense_macs as f64).sum::<f64>() / profile.convs.iter().map(|c| c.dense_macs as f64).sum::<f64>();
+    assert!(profile.convs[0].computed < 0.5 && computed < 0.9, "{:?}", profile.convs);
+}
+
 /// A PFN of two layers (mmdet3d's non-last PFNLayer concatenates each point's features with the
 /// pillar's max; the stock model has one layer): both engines agree on random weights.
 #[test]

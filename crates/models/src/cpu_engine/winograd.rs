@@ -154,6 +154,102 @@ fn forward_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epi
     });
 }
 
+/// [`forward`] on the tiles in `active` only (per tile row, its active tile columns); the other
+/// tiles are copied from `fill` (the conv's output on the empty canvas: see [`super::sparse`]).
+/// As [`forward`]: the active tiles in three passes when their transformed values fit in
+/// [`WHOLE_MAP_VALUES`] (the weights read once), else by tasks of whole tile rows.
+pub(super) fn forward_tiles(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>], fill: &Padded) {
+    let (cin, cout, h) = (x.c, out.c, x.h);
+    assert_eq!((fill.h, fill.w, fill.c), (out.h, out.w, out.c), "host engine: the empty canvas's map");
+    assert_eq!(u.len(), P * cin * cout, "host engine: winograd weights");
+    assert_eq!(active.len(), h.div_ceil(M), "host engine: one list of active tiles per tile row");
+    let n: usize = active.iter().map(Vec::len).sum();
+    if n * P * cin.max(cout) <= WHOLE_MAP_VALUES {
+        tiles_whole(u, b, x, out, epi, active, fill)
+    } else {
+        tiles_by_tasks(u, b, x, out, epi, active, fill)
+    }
+}
+
+/// The tiles of tile rows `ty0..ty0 + rows` that `active` does not list, copied from `fill`.
+fn fill_inactive(dst: &mut [f32], active: &[Vec<usize>], ty0: usize, rows: usize, (h, w): (usize, usize), fill: &Padded) {
+    let tw = w.div_ceil(M);
+    for ty in ty0..ty0 + rows {
+        let mut on = vec![false; tw];
+        active[ty].iter().for_each(|&tx| on[tx] = true);
+        for tx in (0..tw).filter(|&tx| !on[tx]) {
+            super::sparse::fill_tile(dst, (ty, tx), ty0, (h, w), M, fill);
+        }
+    }
+}
+
+/// See [`forward_tiles`]: the three passes of [`forward_whole_map`] over the active tiles.
+fn tiles_whole(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>], fill: &Padded) {
+    let (cin, cout, h, w) = (x.c, out.c, x.h, x.w);
+    let list: Vec<(usize, usize)> = active.iter().enumerate().flat_map(|(ty, txs)| txs.iter().map(move |&tx| (ty, tx))).collect();
+    let first: Vec<usize> = active.iter().scan(0, |acc, txs| { let f = *acc; *acc += txs.len(); Some(f) }).collect();
+    let n = list.len();
+    let row = out.wp() * cout;
+    let zero = vec![0.0f32; cin];
+    let (mut v, mut m) = WHOLE_MAP.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
+    v.resize(n * P * cin, 0.0);
+    m.resize(P * n * cout, 0.0);
+    if n > 0 {
+        v.par_chunks_mut(P * cin).zip(list.par_iter()).for_each(|(vt, &tile)| transform_patch(x, tile, &zero, vt, cin));
+        tile_products(&v, u, &mut m, (n, cin, cout));
+    }
+    let products = &m;
+    out.data[row..row * (h + 1)].par_chunks_mut(M * row).enumerate().for_each(|(ty, dst)| {
+        let mut y = vec![0.0f32; M * M * cout];
+        for (i, &tx) in active[ty].iter().enumerate() {
+            output_tile(&products[(first[ty] + i) * cout..], n * cout, &mut y);
+            finish_tile(&y, (ty, tx), ty, dst, (h, w), b, epi);
+        }
+        fill_inactive(dst, active, ty, 1, (h, w), fill);
+    });
+    WHOLE_MAP.lock().unwrap_or_else(|e| e.into_inner()).push((v, m));
+}
+
+/// See [`forward_tiles`]: tasks of whole tile rows, as [`forward_by_tasks`], on their active tiles.
+fn tiles_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>], fill: &Padded) {
+    let (cin, cout, h, w) = (x.c, out.c, x.h, x.w);
+    let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
+    let row = out.wp() * cout;
+    let rows_per_task = (TILES / tw).clamp(1, th.div_ceil(2 * rayon::current_num_threads()).max(1));
+    let zero = vec![0.0f32; cin];
+    out.data[row..row * (h + 1)].par_chunks_mut(M * rows_per_task * row).enumerate().for_each(|(t, dst)| {
+        let ty0 = t * rows_per_task;
+        let rows = (dst.len() / row).div_ceil(M);
+        fill_inactive(dst, active, ty0, rows, (h, w), fill);
+        let list: Vec<(usize, usize)> = (ty0..ty0 + rows).flat_map(|ty| active[ty].iter().map(move |&tx| (ty, tx))).collect();
+        if list.is_empty() {
+            return;
+        }
+        let (mut v, mut m) = TASK_BLOCKS.take();
+        v.resize(P * TILES.min(list.len()) * cin, 0.0);
+        m.resize(P * TILES.min(list.len()) * cout, 0.0);
+        let mut y = vec![0.0f32; M * M * cout];
+        for block in list.chunks(TILES) {
+            let n = block.len();
+            for (i, &tile) in block.iter().enumerate() {
+                transform_patch(x, tile, &zero, &mut v[i * cin..], n * cin);
+            }
+            for k in 0..P {
+                let (l, r, d) = (View::rows(k * n * cin, cin), View::rows(k * cin * cout, cout), View::rows(k * n * cout, cout));
+                matmul((n, cout, cin), &mut m, d, false, &v, l, u, r, Parallelism::None);
+            }
+            for (i, &tile) in block.iter().enumerate() {
+                output_tile(&m[i * cout..], n * cout, &mut y);
+                finish_tile(&y, tile, ty0, dst, (h, w), b, epi);
+            }
+        }
+        TASK_BLOCKS.set((v, m));
+    });
+}
+
+/// The side of a tile (output pixels), for callers that list tiles.
+pub(super) const TILE: usize = M;
+
 /// Transformed values (of the input, and of the products) of a map done whole: 8 MiB each,
 /// so that they stay in the last-level cache.
 const WHOLE_MAP_VALUES: usize = 2 << 20;
@@ -173,10 +269,7 @@ fn forward_whole_map(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Ep
         transform_patch(x, (ty, tx), &zero, vt, cin);
     });
     // the P products M[k] = V[k] U[k]
-    m.par_chunks_mut(n * cout).enumerate().for_each(|(k, mk)| {
-        let l = View { off: k * cin, rs: P * cin, cs: 1 };
-        matmul((n, cout, cin), mk, View::rows(0, cout), false, &v, l, u, View::rows(k * cin * cout, cout), Parallelism::None);
-    });
+    tile_products(&v, u, &mut m, (n, cin, cout));
     // output transforms and the epilogue, by tile rows (M output rows each)
     let products = &m;
     out.data[row..row * (h + 1)].par_chunks_mut(M * row).enumerate().for_each(|(ty, dst)| {
@@ -318,4 +411,13 @@ fn store(dst: &mut [f32], src: &Lanes) {
     } else {
         dst.copy_from_slice(&src[..n]);
     }
+}
+
+/// The P products M[k] = V[k] U[k] of `n` tiles' input transforms `v` ([tile][k][ci]) and the
+/// transformed weights `u`, into `m` ([k][tile][co]).
+fn tile_products(v: &[f32], u: &[f32], m: &mut [f32], (n, cin, cout): (usize, usize, usize)) {
+    m.par_chunks_mut(n * cout).enumerate().for_each(|(k, mk)| {
+        let l = View { off: k * cin, rs: P * cin, cs: 1 };
+        matmul((n, cout, cin), mk, View::rows(0, cout), false, v, l, u, View::rows(k * cin * cout, cout), Parallelism::None);
+    });
 }

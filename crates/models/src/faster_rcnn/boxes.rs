@@ -84,30 +84,9 @@ fn order_desc(scores: &[f32]) -> Vec<usize> {
     o
 }
 
-/// Where the pairwise IoUs of an NMS come from: computed on the host as the loop reaches each
-/// pair (the CPU twin), or one matrix computed on the model's device ([`iou_matrix_burn`]).
-pub enum Overlaps<'a> {
-    Host,
-    /// Row-major [N, N] IoU of the (shifted) boxes.
-    Matrix(&'a [f32]),
-}
-
-impl Overlaps<'_> {
-    fn iou(&self, boxes: &[Box4], areas: &[f32], i: usize, j: usize) -> f32 {
-        match self {
-            Overlaps::Host => iou(&boxes[i], areas[i], &boxes[j], areas[j]),
-            Overlaps::Matrix(m) => m[i * boxes.len() + j],
-        }
-    }
-}
-
 /// mmcv's `nms` (nms_cpu): in descending score order, a box is suppressed by a kept box when
 /// their IoU is above `iou_threshold`. Returns the kept indices in score order.
 pub fn nms(boxes: &[Box4], scores: &[f32], iou_threshold: f32) -> Vec<usize> {
-    nms_with(boxes, scores, iou_threshold, &Overlaps::Host)
-}
-
-pub fn nms_with(boxes: &[Box4], scores: &[f32], iou_threshold: f32, ov: &Overlaps) -> Vec<usize> {
     let order = order_desc(scores);
     let areas: Vec<f32> = boxes.iter().map(area).collect();
     let mut alive = vec![true; order.len()];
@@ -119,7 +98,7 @@ pub fn nms_with(boxes: &[Box4], scores: &[f32], iou_threshold: f32, ov: &Overlap
         let i = order[oi];
         keep.push(i);
         for oj in oi + 1..order.len() {
-            if alive[oj] && ov.iou(boxes, &areas, i, order[oj]) > iou_threshold {
+            if alive[oj] && iou(&boxes[i], areas[i], &boxes[order[oj]], areas[order[oj]]) > iou_threshold {
                 alive[oj] = false;
             }
         }
@@ -133,10 +112,6 @@ pub fn nms_with(boxes: &[Box4], scores: &[f32], iou_threshold: f32, ov: &Overlap
 /// when IoU >= threshold); a box whose score falls under `min_score` is replaced by the last box,
 /// which is then examined in that slot. Returns (original index, decayed score) in selection order.
 pub fn soft_nms(boxes: &[Box4], scores: &[f32], cfg: &NmsConfig) -> Vec<(usize, f32)> {
-    soft_nms_with(boxes, scores, cfg, &Overlaps::Host)
-}
-
-pub fn soft_nms_with(boxes: &[Box4], scores: &[f32], cfg: &NmsConfig, ov: &Overlaps) -> Vec<(usize, f32)> {
     let areas: Vec<f32> = boxes.iter().map(area).collect();
     let mut sc: Vec<f32> = scores.to_vec();
     let mut ind: Vec<usize> = (0..boxes.len()).collect();
@@ -155,7 +130,7 @@ pub fn soft_nms_with(boxes: &[Box4], scores: &[f32], cfg: &NmsConfig, ov: &Overl
         out.push((ind[i], sc[i]));
         let mut pos = i + 1;
         while pos < n {
-            let ovr = ov.iou(boxes, &areas, ind[i], ind[pos]);
+            let ovr = iou(&boxes[ind[i]], areas[ind[i]], &boxes[ind[pos]], areas[ind[pos]]);
             let weight = match cfg.method.as_str() {
                 "naive" => {
                     if ovr >= cfg.iou_threshold {
@@ -208,51 +183,18 @@ pub fn batched_nms(boxes: &[Box4], scores: &[f32], groups: &[usize], cfg: &NmsCo
     if boxes.is_empty() {
         return Vec::new();
     }
-    suppress(&shifted_for_groups(boxes, groups), scores, cfg, &Overlaps::Host)
+    suppress(&shifted_for_groups(boxes, groups), scores, cfg)
 }
 
 /// The configured suppression on (already shifted) boxes.
-pub fn suppress(shifted: &[Box4], scores: &[f32], cfg: &NmsConfig, ov: &Overlaps) -> Vec<(usize, f32)> {
+pub fn suppress(shifted: &[Box4], scores: &[f32], cfg: &NmsConfig) -> Vec<(usize, f32)> {
     if cfg.kind == "soft_nms" {
-        soft_nms_with(shifted, scores, cfg, ov)
+        soft_nms(shifted, scores, cfg)
     } else {
-        nms_with(shifted, scores, cfg.iou_threshold, ov).into_iter().map(|i| (i, scores[i])).collect()
+        nms(shifted, scores, cfg.iou_threshold).into_iter().map(|i| (i, scores[i])).collect()
     }
 }
 
-/// Values of one block of the device IoU matrix (lavapipe binds at most 128 MiB).
-const IOU_BLOCK_VALUES: usize = 8 << 20;
-
-/// The [N, N] IoU matrix of `boxes` with Burn ops on `device`, in mmcv's f32 order of operations
-/// (w = max(0, min(x2) - max(x1)), inter = w h, inter / (area_i + area_j - inter)), by blocks of
-/// rows. The parallel half of an NMS; the greedy selection stays on the host ([`Overlaps`]).
-pub fn iou_matrix_burn(boxes: &[Box4], device: &burn::tensor::Device) -> Result<Vec<f32>, crate::Error> {
-    use burn::tensor::{Tensor, TensorData};
-    let n = boxes.len();
-    if n == 0 {
-        return Ok(Vec::new());
-    }
-    let flat: Vec<f32> = boxes.iter().flatten().copied().collect();
-    let all = Tensor::<2>::from_data(TensorData::new(flat, [n, 4]), device);
-    let col = |t: &Tensor<2>, k: usize| t.clone().narrow(1, k, 1); // [m, 1]
-    let (x1, y1, x2, y2) = (col(&all, 0).transpose(), col(&all, 1).transpose(), col(&all, 2).transpose(), col(&all, 3).transpose()); // [1, n]
-    let area = (x2.clone() - x1.clone()) * (y2.clone() - y1.clone()); // [1, n]
-    let rows = (IOU_BLOCK_VALUES / n).max(1);
-    let mut out = Vec::with_capacity(n * n);
-    for r0 in (0..n).step_by(rows) {
-        let m = rows.min(n - r0);
-        let blk = all.clone().narrow(0, r0, m);
-        let (a1, b1, a2, b2) = (col(&blk, 0), col(&blk, 1), col(&blk, 2), col(&blk, 3)); // [m, 1]
-        let area_a = (a2.clone() - a1.clone()) * (b2.clone() - b1.clone());
-        let e = |t: Tensor<2>| t.expand([m, n]);
-        let w = (e(a2).min_pair(e(x2.clone())) - e(a1).max_pair(e(x1.clone()))).clamp_min(0.0);
-        let h = (e(b2).min_pair(e(y2.clone())) - e(b1).max_pair(e(y1.clone()))).clamp_min(0.0);
-        let inter = w * h;
-        let iou = inter.clone() / (e(area_a) + e(area.clone()) - inter);
-        out.extend(crate::to_vec(iou)?);
-    }
-    Ok(out)
-}
 
 #[cfg(test)]
 mod tests {

@@ -110,6 +110,30 @@ pub struct FasterRcnn {
     burn: Option<inference::InferenceFrcnn>,
 }
 
+/// The two tensors of a [`crate::to_vecs`] read.
+fn two(mut v: Vec<Vec<f32>>) -> (Vec<f32>, Vec<f32>) {
+    let b = v.pop().unwrap_or_default();
+    (v.pop().unwrap_or_default(), b)
+}
+
+/// The RPN's raw outputs of a batch of `n` images on the host, per image per level (logits,
+/// deltas): every image's and level's maps in ONE read of device memory.
+fn rpn_on_host(heads: Vec<(Tensor<4>, Tensor<4>)>, n: usize) -> Result<Vec<Vec<(HostMap, HostMap)>>, Error> {
+    let mut shapes = Vec::new();
+    let mut ts = Vec::new();
+    for b in 0..n {
+        for t in heads.iter().flat_map(|(c, r)| [c, r]) {
+            let [_, c, h, w] = t.dims();
+            shapes.push([c, h, w]);
+            ts.push(t.clone().narrow(0, b, 1).permute([0, 2, 3, 1]));
+        }
+    }
+    let mut maps = crate::to_vecs(ts)?.into_iter().zip(shapes).map(|(data, shape)| HostMap { data, shape });
+    Ok((0..n)
+        .map(|_| (0..heads.len()).map_while(|_| Some((maps.next()?, maps.next()?))).collect())
+        .collect())
+}
+
 fn host_map(t: Tensor<4>) -> Result<HostMap, Error> {
     let [_, c, h, w] = t.dims();
     Ok(HostMap { data: to_vec(t.permute([0, 2, 3, 1]))?, shape: [c, h, w] })
@@ -241,14 +265,10 @@ impl FasterRcnn {
         let x = Tensor::<4>::from_data(TensorData::new(data, [n, 3, ph, pw]), &self.device);
         let burn = self.burn()?;
         let (_, ps) = burn.features(x);
-        let heads = burn.rpn(&ps);
+        let rpns = rpn_on_host(burn.rpn(&ps), n)?;
         let mut out = Vec::with_capacity(n);
-        for (b, input) in inputs.iter().enumerate() {
+        for ((b, input), rpn) in inputs.iter().enumerate().zip(rpns) {
             let one = |t: &Tensor<4>| t.clone().narrow(0, b, 1);
-            let mut rpn = Vec::with_capacity(heads.len());
-            for (c, r) in &heads {
-                rpn.push((host_map(one(c))?, host_map(one(r))?));
-            }
             let neck = Neck::Device(ps.iter().map(one).collect());
             let (proposals, _) = self.proposals(&rpn, input.img_hw)?;
             let (_, cls, reg) = self.roi_stage(&neck, &proposals, false)?;
@@ -325,11 +345,7 @@ impl FasterRcnn {
                 backbone.push(host_map(c)?);
             }
         }
-        let heads = burn.rpn(&ps);
-        let mut rpn = Vec::with_capacity(heads.len());
-        for (c, r) in heads {
-            rpn.push((host_map(c)?, host_map(r)?));
-        }
+        let rpn = rpn_on_host(burn.rpn(&ps), 1)?.pop().unwrap_or_default();
         Ok((backbone, Neck::Device(ps), rpn))
     }
 
@@ -355,7 +371,7 @@ impl FasterRcnn {
                         let c = self.config.fpn_channels;
                         let t = Tensor::<4>::from_data(TensorData::new(roi_feats.clone(), [n, c, ROI_SIZE, ROI_SIZE]), &self.device);
                         let (cls, reg) = self.burn()?.bbox_head(t);
-                        (to_vec(cls)?, to_vec(reg)?)
+                        two(crate::to_vecs(vec![cls, reg])?)
                     }
                 };
                 Ok((if keep_feats { roi_feats } else { Vec::new() }, cls, reg))
@@ -376,23 +392,10 @@ impl FasterRcnn {
                     return Ok((roi_feats, cls, reg));
                 }
                 let (cls, reg) = self.burn()?.bbox_head(feats);
-                Ok((roi_feats, to_vec(cls)?, to_vec(reg)?))
+                let (cls, reg) = two(crate::to_vecs(vec![cls, reg])?);
+                Ok((roi_feats, cls, reg))
             }
         }
-    }
-
-    /// mmcv's `batched_nms`: on a GPU the IoU matrix is computed there (Burn ops) and the
-    /// selection runs on the host; on the CPU all on the host.
-    fn batched_nms(&self, bxs: &[Box4], scores: &[f32], groups: &[usize], cfg: &config::NmsConfig) -> Result<Vec<(usize, f32)>, Error> {
-        if bxs.is_empty() {
-            return Ok(Vec::new());
-        }
-        let shifted = boxes::shifted_for_groups(bxs, groups);
-        if self.device != Device::flex() {
-            let m = crate::guarded("Faster R-CNN: NMS overlaps", &self.device, || boxes::iou_matrix_burn(&shifted, &self.device))?;
-            return Ok(boxes::suppress(&shifted, scores, cfg, &boxes::Overlaps::Matrix(&m)));
-        }
-        Ok(boxes::suppress(&shifted, scores, cfg, &boxes::Overlaps::Host))
     }
 
     /// mmdet's `RPNHead.predict_by_feat` for one image: per level the `nms_pre` best sigmoid
@@ -429,7 +432,9 @@ impl FasterRcnn {
             scs = keep.iter().map(|&i| scs[i]).collect();
             lvl = keep.iter().map(|&i| lvl[i]).collect();
         }
-        let kept = self.batched_nms(&bxs, &scs, &lvl, &cfg.rpn.nms)?;
+        // the NMS runs on the host on every device: the greedy selection is sequential, and the
+        // overlaps it reaches cost less than an [N, N] matrix read back from a GPU
+        let kept = boxes::batched_nms(&bxs, &scs, &lvl, &cfg.rpn.nms);
         Ok(kept.into_iter().take(cfg.rpn.max_per_img).map(|(i, s)| (bxs[i], s)).unzip())
     }
 
@@ -459,7 +464,7 @@ impl FasterRcnn {
                 labels.push(j);
             }
         }
-        let kept = self.batched_nms(&bxs, &scs, &labels, &cfg.rcnn.nms)?;
+        let kept = boxes::batched_nms(&bxs, &scs, &labels, &cfg.rcnn.nms);
         Ok(kept
             .into_iter()
             .take(cfg.rcnn.max_per_img)

@@ -156,8 +156,11 @@ impl FrustumPointNet {
 
 /// The boxes of a forward's `batch` frustums: its centres and outputs read back and [`decode`]d.
 pub fn predictions(cfg: &FrustumPointNetConfig, f: Forward, batch: usize) -> Result<Vec<Prediction>, Error> {
-    let read = |t: burn::tensor::Tensor<2>| crate::to_vec(t).map_err(|e| e.within("the localizer's output"));
-    let (seg, tnet, out) = (read(f.seg_center)?, read(f.tnet_center)?, read(f.outputs)?);
+    // the three in one read
+    let [seg, tnet, out]: [Vec<f32>; 3] = crate::to_vecs(vec![f.seg_center, f.tnet_center, f.outputs])
+        .map_err(|e| e.within("the localizer's output"))?
+        .try_into()
+        .map_err(|_| Error::Backend("the localizer's output: not three tensors".into()))?;
     let oc = cfg.output_channels();
     Ok((0..batch)
         .map(|i| {

@@ -6,6 +6,7 @@ use super::inference::Folded;
 use crate::fold::FoldedLayer;
 use super::postprocess::HeadMaps;
 use super::voxel::Voxels;
+use crate::cpu_engine::sparse::{empty_maps, Activity};
 use crate::cpu_engine::{matmul, Epilogue, HostConv, HostUp, MapPool, View};
 pub use crate::cpu_engine::Padded;
 use burn::nn::conv::Conv2d;
@@ -67,9 +68,50 @@ impl Default for Scratch {
     }
 }
 
+/// One backbone conv of a profiled forward ([`HostNet::forward_profiled`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ConvProfile {
+    pub ms: f64,
+    /// Its multiply-adds on the whole map (what the dense path does).
+    pub dense_macs: u64,
+    /// The fraction of its output pixels its pillars reach (the sparse path's activity; 1 on the
+    /// dense path).
+    pub active: f64,
+    /// The fraction of its output the sparse path computed (whole Winograd tiles where one
+    /// pixel is active; 1 on the dense path).
+    pub computed: f64,
+}
+
+/// Where one forward's time went.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Profile {
+    pub pfn_ms: f64,
+    pub convs: Vec<ConvProfile>,
+    pub neck_ms: f64,
+    pub head_ms: f64,
+    pub neck_macs: u64,
+    pub head_macs: u64,
+    /// The fraction of head pixels computed (1 on the dense path).
+    pub head_active: f64,
+}
+
+/// The network's maps on an empty canvas: what the sparse path copies where no pillar reaches.
+#[derive(Debug)]
+struct EmptyCanvas {
+    /// Every backbone conv's output, in order.
+    backbone: Vec<Padded>,
+    /// The head's output, [rows, hn * wn] (cls, reg, dir stacked).
+    head: Vec<f32>,
+}
+
 /// The CPU engine's network.
 #[derive(Debug)]
 pub struct HostNet {
+    /// Skip the empty canvas ([`crate::cpu_engine::sparse`]); `false`: every conv on the whole map.
+    sparse: bool,
+    /// The network on an empty canvas of the last grid seen, (ny, nx) (made at the first sparse
+    /// forward on that grid: one dense forward; about 135 MB for KITTI's grid).
+    empty: Mutex<Option<((usize, usize), std::sync::Arc<EmptyCanvas>)>>,
     scratch: Mutex<Scratch>,
     /// (weight [Cin, Cout], bias, Cin, Cout) per PFN layer.
     pfn: Vec<(Vec<f32>, Vec<f32>, usize, usize)>,
@@ -91,7 +133,45 @@ impl HostNet {
         let pfn = f.pfn.iter().map(|l| (l.weight.clone(), l.bias.clone(), l.cin, l.cout)).collect();
         let blocks = f.blocks.iter().map(|b| b.iter().map(backbone_conv).collect::<Result<Vec<_>, _>>()).collect::<Result<_, _>>()?;
         let ups = f.ups.iter().map(HostUp::new).collect::<Result<_, _>>()?;
-        Ok(HostNet { scratch: Mutex::default(), pfn, blocks, ups, head_w: f.head.weight.clone(), head_b: f.head.bias.clone(), head_rows: f.head.rows })
+        Ok(HostNet { sparse: true, empty: Mutex::default(), scratch: Mutex::default(), pfn, blocks, ups, head_w: f.head.weight.clone(), head_b: f.head.bias.clone(), head_rows: f.head.rows })
+    }
+
+    /// The same network with the sparse backbone on or off (the dense path computes every conv on
+    /// the whole map: for comparisons).
+    pub fn with_sparse(mut self, sparse: bool) -> Self {
+        self.sparse = sparse;
+        self
+    }
+
+    pub fn set_sparse(&mut self, sparse: bool) {
+        self.sparse = sparse;
+    }
+
+    pub fn is_sparse(&self) -> bool {
+        self.sparse
+    }
+
+    /// The network on an empty canvas of ny x nx cells (see [`HostNet::empty`]).
+    fn empty_canvas(&self, ny: usize, nx: usize, c: usize) -> std::sync::Arc<EmptyCanvas> {
+        let mut e = self.empty.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((dims, maps)) = &*e {
+            if *dims == (ny, nx) {
+                return maps.clone();
+            }
+        }
+        let backbone = empty_maps(self.blocks.iter().flatten(), (ny, nx, c));
+        let mut outs = Vec::new();
+        let mut k = 0;
+        for b in &self.blocks {
+            k += b.len();
+            outs.push(&backbone[k - 1]);
+        }
+        let (neck, [hn, wn], ctot) = self.neck_dense(&outs, Vec::new(), &mut Vec::new());
+        let h = self.head(&neck, hn, wn, ctot);
+        let head = [h.cls_score, h.bbox_pred, h.dir_cls_pred].concat();
+        let maps = std::sync::Arc::new(EmptyCanvas { backbone, head });
+        *e = Some(((ny, nx), maps.clone()));
+        maps
     }
 
     /// PFN: decorated points [V, M, Cin] -> pillar features [V, C]. Tasks of a few pillars
@@ -137,13 +217,20 @@ impl HostNet {
     /// The whole forward, keeping every stage. `feats` are the decorated points [V, M, Cin].
     pub fn forward_all(&self, vox: &Voxels, feats: &[f32], nx: usize, ny: usize) -> HostIntermediates {
         let mut all = None;
-        self.forward_impl(vox, feats, nx, ny, Some(&mut all));
+        self.forward_impl(vox, feats, nx, ny, Some(&mut all), None);
         all.expect("intermediates")
     }
 
     /// The head's maps only.
     pub fn forward(&self, vox: &Voxels, feats: &[f32], nx: usize, ny: usize) -> HeadMaps {
-        self.forward_impl(vox, feats, nx, ny, None)
+        self.forward_impl(vox, feats, nx, ny, None, None)
+    }
+
+    /// The head's maps and where the time went (benchmarks).
+    pub fn forward_profiled(&self, vox: &Voxels, feats: &[f32], nx: usize, ny: usize) -> (HeadMaps, Profile) {
+        let mut p = Profile::default();
+        let maps = self.forward_impl(vox, feats, nx, ny, None, Some(&mut p));
+        (maps, p)
     }
 
     fn forward_impl(
@@ -153,10 +240,16 @@ impl HostNet {
         nx: usize,
         ny: usize,
         keep: Option<&mut Option<HostIntermediates>>,
+        mut profile: Option<&mut Profile>,
     ) -> HeadMaps {
         let v = vox.len();
         let c = self.pfn.last().map_or(0, |l| l.3);
+        let t = std::time::Instant::now();
         let pfn_out = if v == 0 { Vec::new() } else { self.pfn(feats, v, vox.max_points) };
+        let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
+        if let Some(p) = profile.as_deref_mut() {
+            p.pfn_ms = ms(t);
+        }
         // taken out under a short lock: rayon may start another frame on this thread while it
         // waits for its own tasks, and a call that finds the buffers out just allocates. A
         // panic loses them (the next call allocates fresh, zeroed ones).
@@ -170,16 +263,36 @@ impl HostNet {
             canvas.data[at..at + c].copy_from_slice(&pfn_out[i * c..(i + 1) * c]);
         }
         let mut backbone_out: Vec<Padded> = Vec::new();
-        for b in &self.blocks {
-            let input = backbone_out.last().unwrap_or(&canvas);
-            let (h, w) = b[0].out_size(input);
-            let mut x = b[0].forward(input, scratch.maps.take(h, w, b[0].cout), Epilogue::Relu);
-            for conv in &b[1..] {
-                let (h, w) = conv.out_size(&x);
-                let y = conv.forward(&x, scratch.maps.take(h, w, conv.cout), Epilogue::Relu);
-                scratch.maps.put(std::mem::replace(&mut x, y));
+        // the canvas is the empty one but at the pillars: the sparse path starts from that
+        let empty = self.sparse.then(|| self.empty_canvas(ny, nx, c));
+        let mut act = empty.is_some().then(|| Activity::from_cells(ny, nx, vox.coors.iter().map(|&[_, y, x]| (y as usize, x as usize))));
+        let mut block_act: Option<Vec<Activity>> = empty.is_some().then(Vec::new);
+        for (b, first) in self.blocks.iter().zip(self.blocks.iter().scan(0, |n, b| { *n += b.len(); Some(*n - b.len()) })) {
+            let mut x: Option<Padded> = None;
+            for (i, conv) in b.iter().enumerate() {
+                let input = x.as_ref().or(backbone_out.last()).unwrap_or(&canvas);
+                let (h, w) = conv.out_size(input);
+                let (t, out) = (std::time::Instant::now(), scratch.maps.take(h, w, conv.cout));
+                let y = match (act.take(), &empty) {
+                    (Some(a), Some(e)) => {
+                        let (y, next) = conv.forward_sparse(input, &a, &e.backbone[first + i], out);
+                        act = Some(next);
+                        y
+                    }
+                    _ => conv.forward(input, out, Epilogue::Relu),
+                };
+                if let Some(p) = profile.as_deref_mut() {
+                    let (active, computed) = act.as_ref().map_or((1.0, 1.0), |a| (a.fraction(), conv.sparse_work(input, a)));
+                    p.convs.push(ConvProfile { ms: ms(t), dense_macs: conv.macs(input), active, computed });
+                }
+                if let Some(old) = x.replace(y) {
+                    scratch.maps.put(old);
+                }
             }
-            backbone_out.push(x);
+            backbone_out.push(x.expect("a block has at least one conv"));
+            if let (Some(v), Some(a)) = (block_act.as_mut(), act.as_ref()) {
+                v.push(a.clone());
+            }
         }
         let kept_canvas = keep.is_some().then(|| canvas.clone());
         for &[_, y, x] in &vox.coors {
@@ -188,17 +301,28 @@ impl HostNet {
         }
         scratch.canvas = canvas.data;
 
-        let (hn, wn) = (backbone_out[0].h * self.ups[0].s, backbone_out[0].w * self.ups[0].s);
-        let ctot: usize = self.ups.iter().map(|u| u.cout).sum();
-        let mut neck = std::mem::take(&mut scratch.neck);
-        neck.resize(hn * wn * ctot, 0.0);
-        let mut off = 0;
-        for (u, x) in self.ups.iter().zip(&backbone_out) {
-            assert_eq!((x.h * u.s, x.w * u.s), (hn, wn), "host engine: neck chunks of different sizes");
-            u.forward(x, &mut neck, wn, ctot, off, &mut scratch.up);
-            off += u.cout;
+        let t = std::time::Instant::now();
+        let neck_buf = std::mem::take(&mut scratch.neck);
+        // the sparse neck and head leave the neck map stale where no pillar reaches: the
+        // intermediates (parity checks) are the dense ones
+        let (neck, head, head_active, neck_ms) = match (&empty, &block_act, keep.is_none()) {
+            (Some(e), Some(acts), true) => self.neck_head_sparse(&backbone_out, acts, e, neck_buf),
+            _ => {
+                let outs: Vec<&Padded> = backbone_out.iter().collect();
+                let (neck, [hn, wn], ctot) = self.neck_dense(&outs, neck_buf, &mut scratch.up);
+                let neck_ms = ms(t);
+                let head = self.head(&neck, hn, wn, ctot);
+                (neck, head, 1.0, neck_ms)
+            }
+        };
+        let (hn, wn, ctot) = (head.h, head.w, self.ups.iter().map(|u| u.cout).sum::<usize>());
+        if let Some(p) = profile {
+            p.neck_ms = neck_ms;
+            p.head_ms = ms(t) - neck_ms;
+            p.neck_macs = self.ups.iter().zip(&backbone_out).map(|(u, x)| u.macs(x)).sum();
+            p.head_macs = (hn * wn * ctot * self.head_rows.iter().sum::<usize>()) as u64;
+            p.head_active = head_active;
         }
-        let head = self.head(&neck, hn, wn, ctot);
         match keep {
             Some(k) => {
                 *k = Some(HostIntermediates {
@@ -215,6 +339,100 @@ impl HostNet {
         scratch.neck = neck;
         *self.scratch.lock().unwrap_or_else(|e| e.into_inner()) = scratch;
         head
+    }
+
+    /// The neck's chunks side by side, channels-last [hn, wn, ctot], on the whole maps (`neck`
+    /// and `up`: buffers to reuse). Returns the map, (hn, wn) and ctot.
+    fn neck_dense(&self, outs: &[&Padded], mut neck: Vec<f32>, up: &mut Vec<f32>) -> (Vec<f32>, [usize; 2], usize) {
+        let (hn, wn) = (outs[0].h * self.ups[0].s, outs[0].w * self.ups[0].s);
+        let ctot: usize = self.ups.iter().map(|u| u.cout).sum();
+        neck.resize(hn * wn * ctot, 0.0);
+        let mut off = 0;
+        for (u, x) in self.ups.iter().zip(outs) {
+            assert_eq!((x.h * u.s, x.w * u.s), (hn, wn), "host engine: neck chunks of different sizes");
+            u.forward(x, &mut neck, wn, ctot, off, up);
+            off += u.cout;
+        }
+        (neck, [hn, wn], ctot)
+    }
+
+    /// The neck and the head where the pillars reach: a head pixel where one of the chunks'
+    /// input pixels is active (`acts`: each block output's activity); the neck on each row's
+    /// span of such pixels (the backbone's maps are whole, computed or copied, so any pixel of
+    /// the neck is right), the head on row blocks' ranges of them, copied from the empty canvas
+    /// elsewhere. Returns the neck map (stale outside the spans), the head, the fraction of head
+    /// pixels the pillars reach and the neck's time (ms).
+    fn neck_head_sparse(&self, outs: &[Padded], acts: &[Activity], e: &EmptyCanvas, mut neck: Vec<f32>) -> (Vec<f32>, HeadMaps, f64, f64) {
+        let t = std::time::Instant::now();
+        let (hn, wn) = (outs[0].h * self.ups[0].s, outs[0].w * self.ups[0].s);
+        let ctot: usize = self.ups.iter().map(|u| u.cout).sum();
+        neck.resize(hn * wn * ctot, 0.0);
+        let mut on = vec![false; hn * wn];
+        for (u, a) in self.ups.iter().zip(acts) {
+            assert_eq!((a.h * u.s, a.w * u.s), (hn, wn), "host engine: neck chunks of different sizes");
+            on.par_chunks_mut(wn).enumerate().for_each(|(y, row)| {
+                for (x, v) in row.iter_mut().enumerate() {
+                    *v |= a.px[(y / u.s) * a.w + x / u.s];
+                }
+            });
+        }
+        // per neck row, its first and last pixel to compute
+        let rows: Vec<Option<(usize, usize)>> = on.chunks(wn).map(|r| Some((r.iter().position(|&v| v)?, r.iter().rposition(|&v| v)?))).collect();
+        let mut off = 0;
+        for (u, x) in self.ups.iter().zip(outs) {
+            // an input row's span covers its s output rows' spans
+            let spans: Vec<Option<(usize, usize)>> = (0..x.h)
+                .map(|y| {
+                    rows[y * u.s..(y + 1) * u.s].iter().flatten().fold(None, |acc: Option<(usize, usize)>, &(a, b)| {
+                        let (a, b) = (a / u.s, b / u.s);
+                        Some(acc.map_or((a, b), |(p, q)| (p.min(a), q.max(b))))
+                    })
+                })
+                .collect();
+            u.forward_spans(x, &spans, &mut neck, (wn, ctot, off));
+            off += u.cout;
+        }
+        let neck_ms = t.elapsed().as_secs_f64() * 1e3;
+        let head = self.head_on(&neck, [hn, wn], ctot, &on, &rows, &e.head);
+        let frac = on.iter().filter(|&&v| v).count() as f64 / (hn * wn).max(1) as f64;
+        (neck, head, frac, neck_ms)
+    }
+
+    /// The head where `on` (its per-row spans `rows`), from the neck map; the others copied from
+    /// `empty` (the head's maps on the empty canvas, stacked). By blocks of HEAD_BLOCK rows, one
+    /// product over the flat range from the block's first to its last pixel to compute: the
+    /// pixels inside that range but off (their neck pixels are stale) are copied back after it.
+    fn head_on(&self, neck: &[f32], [hn, wn]: [usize; 2], ctot: usize, on: &[bool], rows: &[Option<(usize, usize)>], empty: &[f32]) -> HeadMaps {
+        const HEAD_BLOCK: usize = 16;
+        let hw = hn * wn;
+        let nrows: usize = self.head_rows.iter().sum();
+        assert_eq!(empty.len(), nrows * hw, "host engine: the empty canvas's head");
+        let mut out = empty.to_vec();
+        let ranges: Vec<(usize, usize)> = (0..hn)
+            .step_by(HEAD_BLOCK)
+            .filter_map(|y0| {
+                let y1 = (y0 + HEAD_BLOCK).min(hn);
+                let first = (y0..y1).find_map(|y| rows[y].map(|(a, _)| y * wn + a))?;
+                let last = (y0..y1).rev().find_map(|y| rows[y].map(|(_, b)| y * wn + b))?;
+                Some((first, last + 1))
+            })
+            .collect();
+        for &(p0, p1) in &ranges {
+            // out[:, p0..p1] = W [rows, C] * neck[p0..p1]^T
+            let rhs = View { off: p0 * ctot, rs: 1, cs: ctot };
+            matmul((nrows, p1 - p0, ctot), &mut out, View { off: p0, rs: hw, cs: 1 }, false, &self.head_w, View::rows(0, ctot), neck, rhs, Parallelism::Rayon(0));
+        }
+        out.par_chunks_mut(hw).zip(empty.par_chunks(hw)).zip(&self.head_b).for_each(|((r, e), &b)| {
+            for &(p0, p1) in &ranges {
+                for p in p0..p1 {
+                    r[p] = if on[p] { r[p] + b } else { e[p] };
+                }
+            }
+        });
+        let [a, b, _] = self.head_rows;
+        let dir = out.split_off((a + b) * hw);
+        let reg = out.split_off(a * hw);
+        HeadMaps { cls_score: out, bbox_pred: reg, dir_cls_pred: dir, h: hn, w: wn }
     }
 
     /// The head's maps [rows, hn * wn] from the channels-last neck map.

@@ -28,7 +28,7 @@ pub use network::{HeadOutput, Intermediates, PointPillarsNet};
 pub use postprocess::{HeadMaps, RawBox};
 pub use voxel::Voxels;
 
-use crate::{to_vec, Engine, Error};
+use crate::{to_vecs, Engine, Error};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use geometry::Det3d;
 use std::path::Path;
@@ -112,6 +112,30 @@ impl PointPillars {
         // the engine is the caller's choice now, not a fallback
         self.engine_fallback = None;
         Ok(self)
+    }
+
+    /// The CPU engine's backbone with the sparse path ([`crate::cpu_engine::sparse`], the default)
+    /// or dense (every conv on the whole map: for comparisons). No effect on Burn.
+    pub fn with_sparse_backbone(mut self, sparse: bool) -> Self {
+        self.set_sparse_backbone(sparse);
+        self
+    }
+
+    /// [`PointPillars::with_sparse_backbone`] in place.
+    pub fn set_sparse_backbone(&mut self, sparse: bool) {
+        if let Runner::Host(h) = &mut self.runner {
+            h.set_sparse(sparse);
+        }
+    }
+
+    /// The head's maps by the CPU engine and where its time went (benchmarks); `None` on Burn.
+    pub fn run_profiled(&self, vox: &Voxels) -> Result<Option<(HeadMaps, host::Profile)>, Error> {
+        self.check_voxels(vox)?;
+        let [nx, ny, _] = self.config.grid_size();
+        Ok(match &self.runner {
+            Runner::Host(host) => Some(host.forward_profiled(vox, &self.features(vox), nx, ny)),
+            Runner::Burn(_) => None,
+        })
     }
 
     /// Why the CPU device runs this network on Burn instead of the CPU engine, if it does.
@@ -256,16 +280,13 @@ impl PointPillars {
         })
     }
 
-    /// Read head outputs (tensors) back to the host.
+    /// Read head outputs (tensors) back to the host, the three maps in one read.
     pub fn head_maps(&self, head: HeadOutput) -> Result<HeadMaps, Error> {
         let [_, _, h, w] = head.cls_score.dims();
-        Ok(HeadMaps {
-            cls_score: to_vec(head.cls_score)?,
-            bbox_pred: to_vec(head.bbox_pred)?,
-            dir_cls_pred: to_vec(head.dir_cls_pred)?,
-            h,
-            w,
-        })
+        let [cls_score, bbox_pred, dir_cls_pred]: [Vec<f32>; 3] = to_vecs(vec![head.cls_score, head.bbox_pred, head.dir_cls_pred])?
+            .try_into()
+            .map_err(|_| Error::Backend("reading the head's maps back: not three maps".into()))?;
+        Ok(HeadMaps { cls_score, bbox_pred, dir_cls_pred, h, w })
     }
 
     /// Post-processing of read-back head outputs (sigmoid, top-k, decode, NMS, direction).
