@@ -92,7 +92,7 @@ fn main() {
         ids.len(),
         std::env::var("HLCF_PP_WEIGHTS").unwrap_or_else(|_| "random, BatchNorm shifts random".into())
     );
-    println!("frame   pillars  dense ms  sparse ms  ratio  head maps max |diff| / max  boxes (dense, sparse, worst score diff)");
+    println!("frame   pillars  dense ms  sparse ms  ratio  head maps max |diff| / max  boxes (dense, sparse, dense with a sparse twin)");
     let (mut all_dense, mut all_sparse) = (Vec::new(), Vec::new());
     let mut stage: [(Vec<f64>, Vec<f64>); 4] = std::array::from_fn(|_| (Vec::new(), Vec::new())); // pfn, backbone, neck, head
     let mut layers: Vec<(f64, f64, f64, f64)> = Vec::new(); // active, computed, dense ms, sparse ms (sums)
@@ -126,10 +126,15 @@ fn main() {
             .flat_map(|(a, b)| a.iter().zip(b.iter()).map(|(x, y)| (x - y).abs()))
             .fold(0.0f32, f32::max);
         let (bd, bs) = (net.postprocess(&md), net.postprocess(&ms));
-        let worst_score = bd.iter().zip(&bs).map(|(a, b)| (a.score - b.score).abs()).fold(0.0f32, f32::max);
+        // a dense box's twin: same label, score within 1e-5, every coordinate within 1e-4 (random
+        // weights give runs of equal scores, whose order rounding may change)
+        let twins = bd
+            .iter()
+            .filter(|a| bs.iter().any(|b| a.label == b.label && (a.score - b.score).abs() < 1e-5 && a.bbox.iter().zip(&b.bbox).all(|(p, q)| (p - q).abs() < 1e-4)))
+            .count();
         let (d, s) = (median(td), median(ts));
         println!(
-            "{id}  {:7}  {d:8.1}  {s:9.1}  {:5.2}  {diff:.2e} / {scale:.2e}  {} {} {worst_score:.1e}",
+            "{id}  {:7}  {d:8.1}  {s:9.1}  {:5.2}  {diff:.2e} / {scale:.2e}  {} {} {twins}",
             vox.len(),
             d / s,
             bd.len(),
@@ -158,11 +163,12 @@ fn main() {
     let n = ids.len() as f64;
     let (d, s) = (median(all_dense.clone()), median(all_sparse.clone()));
     println!(
-        "median over frames: dense {d:.1} ms, sparse {s:.1} ms, {:.2}x; means {:.1} / {:.1} ms, {:.2}x",
+        "median over frames: dense {d:.1} ms, sparse {s:.1} ms, {:.2}x; means {:.1} / {:.1} ms, {:.2}x; median of the frames' ratios {:.2}x",
         d / s,
         all_dense.iter().sum::<f64>() / n,
         all_sparse.iter().sum::<f64>() / n,
-        all_dense.iter().sum::<f64>() / all_sparse.iter().sum::<f64>()
+        all_dense.iter().sum::<f64>() / all_sparse.iter().sum::<f64>(),
+        median(all_dense.iter().zip(&all_sparse).map(|(a, b)| a / b).collect())
     );
     for (name, (a, b)) in ["pillar net", "backbone", "neck", "head"].iter().zip(stage) {
         let (a, b) = (median(a), median(b));

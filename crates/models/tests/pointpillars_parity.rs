@@ -249,14 +249,17 @@ fn the_executors_agree_on_every_stage() {
 }
 
 /// The CPU engine's sparse backbone (its default) against its dense one on the fixture's real
-/// points: every stage equal within the parity tolerance (rounding apart), and the sparse path
-/// skipped part of the work (the fixture's frame leaves most of its 64 x 64 canvas empty).
+/// points, after a frame of other points: every stage equal within the parity tolerance
+/// (rounding apart), and the sparse path skipped part of the work (the fixture's frame leaves most of its 64 x 64 canvas empty).
 #[test]
 fn the_sparse_backbone_equals_the_dense_one() {
     let Some(f) = tiny() else { return };
     let points: Vec<[f32; 4]> = f.io["points"].to_f32().chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
     let mut m = PointPillars::load(f.cfg.clone(), &f.weights, &Device::flex()).unwrap();
     let vox = m.voxelize(&points);
+    // a frame of other pillars first: the second reuses its maps (only what it wrote is restored)
+    let other: Vec<[f32; 4]> = points.iter().step_by(3).copied().collect();
+    m.run(&m.voxelize(&other)).unwrap();
     let (sparse, profile) = m.run_profiled(&vox).unwrap().expect("the CPU engine");
     let sparse_all = m.forward_all(&vox).unwrap();
     m.set_sparse_backbone(false);

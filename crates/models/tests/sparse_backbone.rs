@@ -16,18 +16,15 @@ fn values(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// A chain of ReLU convs (stride 2, then Winograd-sized and small stride-1 maps) on a map that
-/// is zero but for a few pixels: the sparse path gives the dense path's values everywhere
-/// (within rounding), and its activity covers every pixel that differs from the constant.
+/// A chain of ReLU convs (stride 2, then Winograd-sized and small stride-1 maps) on maps that are
+/// zero but for a few pixels: the sparse path gives the dense path's values everywhere (within
+/// rounding), and its activity covers every pixel that differs from the empty canvas's map. The
+/// second frame (other pixels) reuses the first frame's output maps with what it wrote there, as
+/// PointPillars' CPU engine does: only those pixels are copied back.
 #[test]
 fn sparse_convs_equal_the_dense_ones() {
     let (h, w, c) = (61, 83, 16);
-    let cells = [(0usize, 0usize), (30, 40), (31, 40), (60, 82), (12, 70), (45, 3)];
-    let mut canvas = Padded::zeros(h, w, c);
-    for (i, &(y, x)) in cells.iter().enumerate() {
-        let at = canvas.at(y, x);
-        canvas.data[at..at + c].copy_from_slice(&values(c, i as u64 + 1).iter().map(|v| v.abs()).collect::<Vec<_>>());
-    }
+    let frames: [&[(usize, usize)]; 2] = [&[(0, 0), (30, 40), (31, 40), (60, 82), (12, 70), (45, 3)], &[(5, 5), (30, 41), (50, 20), (60, 0)]];
     let convs: Vec<HostConv> = [(2usize, 16usize), (1, 24), (1, 24), (2, 24), (1, 8)]
         .iter()
         .enumerate()
@@ -42,29 +39,43 @@ fn sparse_convs_equal_the_dense_ones() {
         .collect();
     // the empty canvas's maps (positive biases: they are not zero, and vary near the border)
     let empty = empty_maps(&convs, (h, w, c));
-    let mut dense = canvas.clone();
-    let (mut map, mut act) = (canvas, Activity::from_cells(h, w, cells));
-    for (i, conv) in convs.iter().enumerate() {
-        let (oh, ow) = conv.out_size(&dense);
-        dense = conv.forward(&dense, Padded::zeros(oh, ow, conv.cout), Epilogue::Relu);
-        (map, act) = conv.forward_sparse(&map, &act, &empty[i], Padded::zeros(oh, ow, conv.cout));
-        let scale = dense.data.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        let worst = dense.data.iter().zip(&map.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        assert!(worst < 1e-5 * scale, "conv {i}: max |dense - sparse| {worst} (largest {scale})");
-        // pixels the pillars do not reach hold the empty canvas's values in the dense map too
-        let mut border_varies = false;
-        for y in 0..oh {
-            for x in 0..ow {
-                let (at, e) = (dense.at(y, x), empty[i].at(y, x));
-                if !act.px[y * ow + x] {
-                    let d = dense.data[at..at + conv.cout].iter().zip(&empty[i].data[e..e + conv.cout]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-                    assert!(d < 1e-5 * scale, "conv {i}: unreached ({y}, {x}) is {d} off the empty canvas");
-                }
-                border_varies |= empty[i].data[e] != empty[i].data[empty[i].at(oh / 2, ow / 2)];
-            }
+    let mut kept: Vec<Option<(Padded, Activity)>> = vec![None; convs.len()];
+    for (f, cells) in frames.iter().enumerate() {
+        let mut canvas = Padded::zeros(h, w, c);
+        for (i, &(y, x)) in cells.iter().enumerate() {
+            let at = canvas.at(y, x);
+            canvas.data[at..at + c].copy_from_slice(&values(c, (10 * f + i) as u64 + 1).iter().map(|v| v.abs()).collect::<Vec<_>>());
         }
-        assert!(border_varies || i == 0, "conv {i}: the empty canvas's map varies near the border");
-        assert!(act.fraction() < 1.0, "conv {i}: something is skipped");
+        let mut dense = canvas.clone();
+        let (mut map, mut act) = (canvas, Activity::from_cells(h, w, cells.iter().copied()));
+        for (i, conv) in convs.iter().enumerate() {
+            let (oh, ow) = conv.out_size(&dense);
+            dense = conv.forward(&dense, Padded::zeros(oh, ow, conv.cout), Epilogue::Relu);
+            let (out, wrote) = match kept[i].take() {
+                Some((m, wrote)) => (m, Some(wrote)),
+                None => (Padded::zeros(oh, ow, conv.cout), None),
+            };
+            let (y, next, wrote) = conv.forward_sparse(&map, &act, &empty[i], out, wrote.as_ref());
+            kept[i] = Some((y.clone(), wrote));
+            (map, act) = (y, next);
+            let scale = dense.data.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            let worst = dense.data.iter().zip(&map.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-5 * scale, "frame {f}, conv {i}: max |dense - sparse| {worst} (largest {scale})");
+            // pixels the pillars do not reach hold the empty canvas's values in the dense map too
+            let mut border_varies = false;
+            for y in 0..oh {
+                for x in 0..ow {
+                    let (at, e) = (dense.at(y, x), empty[i].at(y, x));
+                    if !act.px[y * ow + x] {
+                        let d = dense.data[at..at + conv.cout].iter().zip(&empty[i].data[e..e + conv.cout]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                        assert!(d < 1e-5 * scale, "frame {f}, conv {i}: unreached ({y}, {x}) is {d} off the empty canvas");
+                    }
+                    border_varies |= empty[i].data[e] != empty[i].data[empty[i].at(oh / 2, ow / 2)];
+                }
+            }
+            assert!(border_varies || i == 0, "conv {i}: the empty canvas's map varies near the border");
+            assert!(act.fraction() < 1.0, "frame {f}, conv {i}: something is skipped");
+        }
     }
 }
 

@@ -12,6 +12,11 @@
 //! everything the next conv reads is thus what the dense conv would compute, but for rounding.
 //! The tiles are Winograd's (4 x 4 output pixels) for the stride-1 3x3 convs; the other convs
 //! (stride 2: im2col) compute the active pixels alone.
+//!
+//! The copies cost what the unreached part of a map weighs, most of it on the first block. A
+//! caller that keeps one output map per conv from frame to frame passes what it wrote last time
+//! ([`HostConv::forward_sparse`]'s `written`): only those pixels are copied back, the rest of the
+//! map already holds the empty canvas's values.
 
 use super::{matmul, winograd, Epilogue, HostConv, Padded, View, TASK_BLOCKS};
 use gemm::Parallelism;
@@ -91,17 +96,27 @@ impl Activity {
     }
 }
 
-/// Copy tile (ty, tx) (side `t`) of the map (h, w) from `from` (same dims); `dst` holds the
-/// output's padded rows from tile row `ty0`'s on.
-pub(super) fn fill_tile(dst: &mut [f32], (ty, tx): (usize, usize), ty0: usize, (h, w): (usize, usize), t: usize, from: &Padded) {
-    let c = from.c;
-    let row = (w + 2) * c;
-    let (x0, x1) = (t * tx, (t * (tx + 1)).min(w));
-    for yy in t * ty..(t * (ty + 1)).min(h) {
-        let at = (yy - t * ty0) * row + (x0 + 1) * c;
-        let src = from.at(yy, x0);
-        dst[at..at + (x1 - x0) * c].copy_from_slice(&from.data[src..src + (x1 - x0) * c]);
-    }
+/// The pixels of `out` that `written` marks (all of them without it) and `computed` does not,
+/// copied from `from` (same dims): what makes `out` the empty canvas's map outside `computed`.
+fn restore(out: &mut Padded, from: &Padded, written: Option<&Activity>, computed: &Activity) {
+    let (w, c) = (out.w, out.c);
+    let row = out.wp() * c;
+    out.data[row..row * (out.h + 1)].par_chunks_mut(row).enumerate().for_each(|(y, dst)| {
+        let stale = |x: usize| written.is_none_or(|wr| wr.px[y * w + x]) && !computed.px[y * w + x];
+        let mut x = 0;
+        while x < w {
+            if !stale(x) {
+                x += 1;
+                continue;
+            }
+            let x0 = x;
+            while x < w && stale(x) {
+                x += 1;
+            }
+            let src = from.at(y, x0);
+            dst[(x0 + 1) * c..(x + 1) * c].copy_from_slice(&from.data[src..src + (x - x0) * c]);
+        }
+    });
 }
 
 /// The maps of a chain of ReLU convs on an all-zero input of (h, w, c): what a sparse forward
@@ -121,22 +136,37 @@ pub fn empty_maps<'a>(convs: impl IntoIterator<Item = &'a HostConv>, (h, w, c): 
 impl HostConv {
     /// relu(conv(x) + b) where `x`'s activity `act` reaches ([`Activity::through_conv`]), the
     /// other pixels copied from `empty` (this conv's output on the empty canvas, see
-    /// [`empty_maps`]). `out` must have the output's dims and a zero border. Returns the output
-    /// and its activity.
-    pub fn forward_sparse(&self, x: &Padded, act: &Activity, empty: &Padded, mut out: Padded) -> (Padded, Activity) {
+    /// [`empty_maps`]). `out` must have the output's dims and a zero border; `written`: the pixels
+    /// of `out` that may differ from `empty` (what this returned last time for this buffer),
+    /// `None` for a buffer of unknown contents. Returns the output, its activity and the pixels
+    /// it wrote.
+    pub fn forward_sparse(&self, x: &Padded, act: &Activity, empty: &Padded, mut out: Padded, written: Option<&Activity>) -> (Padded, Activity, Activity) {
         let (oh, ow) = self.out_size(x);
         assert_eq!((out.h, out.w, out.c), (oh, ow, self.cout), "host engine: conv output dims");
         assert_eq!((empty.h, empty.w, empty.c), (oh, ow, self.cout), "host engine: the empty canvas's map");
         assert_eq!((act.h, act.w), (x.h, x.w), "host engine: the input's activity");
+        assert!(written.is_none_or(|w| (w.h, w.w) == (oh, ow)), "host engine: the output's written pixels");
         let act = act.through_conv(self.k, self.stride);
-        match (&self.wino, self.uses_winograd(x), self.stride) {
+        let computed = match (&self.wino, self.uses_winograd(x), self.stride) {
             (Some(u), true, _) if self.sparse_work(x, &act) < 1.0 => {
-                winograd::forward_tiles(u, &self.b, x, &mut out, Epilogue::Relu, &act.tiles(winograd::TILE), empty)
+                let tiles = act.tiles(winograd::TILE);
+                let t = winograd::TILE;
+                let computed = Activity { h: oh, w: ow, px: (0..oh * ow).map(|p| tiles[p / ow / t].binary_search(&(p % ow / t)).is_ok()).collect() };
+                restore(&mut out, empty, written, &computed);
+                winograd::forward_tiles(u, &self.b, x, &mut out, Epilogue::Relu, &tiles);
+                computed
             }
-            (_, false, 2) => self.im2col_active(x, &mut out, &act, empty),
-            _ => out = self.forward(x, out, Epilogue::Relu),
-        }
-        (out, act)
+            (_, false, 2) => {
+                restore(&mut out, empty, written, &act);
+                self.im2col_active(x, &mut out, &act);
+                act.clone()
+            }
+            _ => {
+                out = self.forward(x, out, Epilogue::Relu);
+                Activity { h: oh, w: ow, px: vec![true; oh * ow] }
+            }
+        };
+        (out, act, computed)
     }
 
     /// The fraction of its output a sparse forward on `x` computes when the output's activity is
@@ -155,8 +185,8 @@ impl HostConv {
     }
 
     /// The im2col path on the active output pixels only (by tasks of whole output rows), the
-    /// others copied from `empty`.
-    fn im2col_active(&self, x: &Padded, out: &mut Padded, act: &Activity, empty: &Padded) {
+    /// others left as they are.
+    fn im2col_active(&self, x: &Padded, out: &mut Padded, act: &Activity) {
         let (cout, kk) = (self.cout, self.k * self.k * self.cin);
         let (ho, wo) = (out.h, out.w);
         let row = out.wp() * cout;
@@ -169,12 +199,6 @@ impl HostConv {
             let n = dst.len() / row;
             let pixels: Vec<(usize, usize)> =
                 (y0..y0 + n).flat_map(|yo| (0..wo).map(move |xo| (yo, xo))).filter(|&(yo, xo)| act.px[yo * wo + xo]).collect();
-            for r in 0..n {
-                for xo in (0..wo).filter(|&xo| !act.px[(y0 + r) * wo + xo]) {
-                    let src = empty.at(y0 + r, xo);
-                    dst[r * row + (xo + 1) * cout..][..cout].copy_from_slice(&empty.data[src..src + cout]);
-                }
-            }
             if pixels.is_empty() {
                 return;
             }

@@ -155,36 +155,24 @@ fn forward_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epi
 }
 
 /// [`forward`] on the tiles in `active` only (per tile row, its active tile columns); the other
-/// tiles are copied from `fill` (the conv's output on the empty canvas: see [`super::sparse`]).
+/// tiles of `out` are left as they are (the caller keeps them equal to the conv's output on the
+/// empty canvas: see [`super::sparse`]).
 /// As [`forward`]: the active tiles in three passes when their transformed values fit in
 /// [`WHOLE_MAP_VALUES`] (the weights read once), else by tasks of whole tile rows.
-pub(super) fn forward_tiles(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>], fill: &Padded) {
+pub(super) fn forward_tiles(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>]) {
     let (cin, cout, h) = (x.c, out.c, x.h);
-    assert_eq!((fill.h, fill.w, fill.c), (out.h, out.w, out.c), "host engine: the empty canvas's map");
     assert_eq!(u.len(), P * cin * cout, "host engine: winograd weights");
     assert_eq!(active.len(), h.div_ceil(M), "host engine: one list of active tiles per tile row");
     let n: usize = active.iter().map(Vec::len).sum();
     if n * P * cin.max(cout) <= WHOLE_MAP_VALUES {
-        tiles_whole(u, b, x, out, epi, active, fill)
+        tiles_whole(u, b, x, out, epi, active)
     } else {
-        tiles_by_tasks(u, b, x, out, epi, active, fill)
-    }
-}
-
-/// The tiles of tile rows `ty0..ty0 + rows` that `active` does not list, copied from `fill`.
-fn fill_inactive(dst: &mut [f32], active: &[Vec<usize>], ty0: usize, rows: usize, (h, w): (usize, usize), fill: &Padded) {
-    let tw = w.div_ceil(M);
-    for ty in ty0..ty0 + rows {
-        let mut on = vec![false; tw];
-        active[ty].iter().for_each(|&tx| on[tx] = true);
-        for tx in (0..tw).filter(|&tx| !on[tx]) {
-            super::sparse::fill_tile(dst, (ty, tx), ty0, (h, w), M, fill);
-        }
+        tiles_by_tasks(u, b, x, out, epi, active)
     }
 }
 
 /// See [`forward_tiles`]: the three passes of [`forward_whole_map`] over the active tiles.
-fn tiles_whole(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>], fill: &Padded) {
+fn tiles_whole(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>]) {
     let (cin, cout, h, w) = (x.c, out.c, x.h, x.w);
     let list: Vec<(usize, usize)> = active.iter().enumerate().flat_map(|(ty, txs)| txs.iter().map(move |&tx| (ty, tx))).collect();
     let first: Vec<usize> = active.iter().scan(0, |acc, txs| { let f = *acc; *acc += txs.len(); Some(f) }).collect();
@@ -205,13 +193,12 @@ fn tiles_whole(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue
             output_tile(&products[(first[ty] + i) * cout..], n * cout, &mut y);
             finish_tile(&y, (ty, tx), ty, dst, (h, w), b, epi);
         }
-        fill_inactive(dst, active, ty, 1, (h, w), fill);
     });
     WHOLE_MAP.lock().unwrap_or_else(|e| e.into_inner()).push((v, m));
 }
 
 /// See [`forward_tiles`]: tasks of whole tile rows, as [`forward_by_tasks`], on their active tiles.
-fn tiles_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>], fill: &Padded) {
+fn tiles_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>]) {
     let (cin, cout, h, w) = (x.c, out.c, x.h, x.w);
     let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
     let row = out.wp() * cout;
@@ -220,7 +207,6 @@ fn tiles_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilo
     out.data[row..row * (h + 1)].par_chunks_mut(M * rows_per_task * row).enumerate().for_each(|(t, dst)| {
         let ty0 = t * rows_per_task;
         let rows = (dst.len() / row).div_ceil(M);
-        fill_inactive(dst, active, ty0, rows, (h, w), fill);
         let list: Vec<(usize, usize)> = (ty0..ty0 + rows).flat_map(|ty| active[ty].iter().map(move |&tx| (ty, tx))).collect();
         if list.is_empty() {
             return;

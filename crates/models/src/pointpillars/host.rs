@@ -57,6 +57,12 @@ struct Scratch {
     up: Vec<f32>,
     /// Backbone maps of earlier frames (zero borders, stale interiors), reused by dims.
     maps: MapPool,
+    /// The sparse path's output map of each backbone conv from the last frame, with the pixels
+    /// it wrote: the rest still holds the empty canvas's values, which the next frame then need
+    /// not copy again.
+    resident: Vec<Option<(Padded, Activity)>>,
+    /// The grid (ny, nx) the resident maps belong to (their empty canvas's).
+    resident_grid: (usize, usize),
 }
 
 /// Backbone maps kept between frames (one frame leaves about six).
@@ -64,7 +70,18 @@ const MAPS_KEPT: usize = 8;
 
 impl Default for Scratch {
     fn default() -> Self {
-        Scratch { canvas: Vec::new(), neck: Vec::new(), up: Vec::new(), maps: MapPool::new(MAPS_KEPT) }
+        Scratch { canvas: Vec::new(), neck: Vec::new(), up: Vec::new(), maps: MapPool::new(MAPS_KEPT), resident: Vec::new(), resident_grid: (0, 0) }
+    }
+}
+
+impl Scratch {
+    /// Conv `k`'s output map after use: kept for conv `k`'s next sparse forward when that path
+    /// wrote it (with what it wrote), else back to the pool.
+    fn keep_map(&mut self, k: usize, m: Padded, written: &mut [Option<Activity>]) {
+        match written[k].take() {
+            Some(w) => self.resident[k] = Some((m, w)),
+            None => self.maps.put(m),
+        }
     }
 }
 
@@ -267,26 +284,39 @@ impl HostNet {
         let empty = self.sparse.then(|| self.empty_canvas(ny, nx, c));
         let mut act = empty.is_some().then(|| Activity::from_cells(ny, nx, vox.coors.iter().map(|&[_, y, x]| (y as usize, x as usize))));
         let mut block_act: Option<Vec<Activity>> = empty.is_some().then(Vec::new);
+        let n_convs = self.blocks.iter().map(Vec::len).sum();
+        if scratch.resident_grid != (ny, nx) {
+            scratch.resident.clear();
+            scratch.resident_grid = (ny, nx);
+        }
+        scratch.resident.resize_with(n_convs, || None);
+        // per conv, the pixels the sparse path wrote into its output map
+        let mut written: Vec<Option<Activity>> = vec![None; n_convs];
         for (b, first) in self.blocks.iter().zip(self.blocks.iter().scan(0, |n, b| { *n += b.len(); Some(*n - b.len()) })) {
             let mut x: Option<Padded> = None;
             for (i, conv) in b.iter().enumerate() {
                 let input = x.as_ref().or(backbone_out.last()).unwrap_or(&canvas);
                 let (h, w) = conv.out_size(input);
-                let (t, out) = (std::time::Instant::now(), scratch.maps.take(h, w, conv.cout));
+                let t = std::time::Instant::now();
                 let y = match (act.take(), &empty) {
                     (Some(a), Some(e)) => {
-                        let (y, next) = conv.forward_sparse(input, &a, &e.backbone[first + i], out);
+                        let (out, wrote) = match scratch.resident[first + i].take() {
+                            Some((m, wrote)) if (m.h, m.w, m.c) == (h, w, conv.cout) => (m, Some(wrote)),
+                            _ => (scratch.maps.take(h, w, conv.cout), None),
+                        };
+                        let (y, next, wrote) = conv.forward_sparse(input, &a, &e.backbone[first + i], out, wrote.as_ref());
+                        written[first + i] = Some(wrote);
                         act = Some(next);
                         y
                     }
-                    _ => conv.forward(input, out, Epilogue::Relu),
+                    _ => conv.forward(input, scratch.maps.take(h, w, conv.cout), Epilogue::Relu),
                 };
                 if let Some(p) = profile.as_deref_mut() {
                     let (active, computed) = act.as_ref().map_or((1.0, 1.0), |a| (a.fraction(), conv.sparse_work(input, a)));
                     p.convs.push(ConvProfile { ms: ms(t), dense_macs: conv.macs(input), active, computed });
                 }
                 if let Some(old) = x.replace(y) {
-                    scratch.maps.put(old);
+                    scratch.keep_map(first + i - 1, old, &mut written);
                 }
             }
             backbone_out.push(x.expect("a block has at least one conv"));
@@ -334,7 +364,10 @@ impl HostNet {
                     head: head.clone(),
                 })
             }
-            None => backbone_out.into_iter().for_each(|m| scratch.maps.put(m)),
+            None => {
+                let last = self.blocks.iter().scan(0, |n, b| { *n += b.len(); Some(*n - 1) });
+                backbone_out.into_iter().zip(last).for_each(|(m, k)| scratch.keep_map(k, m, &mut written));
+            }
         }
         scratch.neck = neck;
         *self.scratch.lock().unwrap_or_else(|e| e.into_inner()) = scratch;
