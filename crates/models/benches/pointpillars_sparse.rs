@@ -94,7 +94,8 @@ fn main() {
     );
     println!("frame   pillars  dense ms  sparse ms  ratio  head maps max |diff| / max  boxes (dense, sparse, dense with a sparse twin)");
     let (mut all_dense, mut all_sparse) = (Vec::new(), Vec::new());
-    let mut stage: [(Vec<f64>, Vec<f64>); 4] = std::array::from_fn(|_| (Vec::new(), Vec::new())); // pfn, backbone, neck, head
+    // pfn, backbone, neck + head (the sparse path computes the two fused, by rows)
+    let mut stage: [(Vec<f64>, Vec<f64>); 3] = std::array::from_fn(|_| (Vec::new(), Vec::new()));
     let mut layers: Vec<(f64, f64, f64, f64)> = Vec::new(); // active, computed, dense ms, sparse ms (sums)
     let mut dense_macs = 0u64;
     let mut head_active = 0.0;
@@ -144,7 +145,7 @@ fn main() {
         all_sparse.push(s);
         for (p, i) in pd.iter().map(|p| (p, 0)).chain(ps.iter().map(|p| (p, 1))) {
             let blocks: f64 = p.convs.iter().map(|c| c.ms).sum();
-            for (k, v) in [p.pfn_ms, blocks, p.neck_ms, p.head_ms].into_iter().enumerate() {
+            for (k, v) in [p.pfn_ms, blocks, p.neck_ms + p.head_ms].into_iter().enumerate() {
                 if i == 0 { stage[k].0.push(v) } else { stage[k].1.push(v) }
             }
         }
@@ -170,9 +171,9 @@ fn main() {
         all_dense.iter().sum::<f64>() / all_sparse.iter().sum::<f64>(),
         median(all_dense.iter().zip(&all_sparse).map(|(a, b)| a / b).collect())
     );
-    for (name, (a, b)) in ["pillar net", "backbone", "neck", "head"].iter().zip(stage) {
+    for (name, (a, b)) in ["pillar net", "backbone", "neck + head"].iter().zip(stage) {
         let (a, b) = (median(a), median(b));
-        println!("  {name:10}  dense {a:7.1} ms  sparse {b:7.1} ms  {:.2}x", a / b.max(1e-9));
+        println!("  {name:11}  dense {a:7.1} ms  sparse {b:7.1} ms  {:.2}x", a / b.max(1e-9));
     }
     println!("backbone conv: output its pillars reach (may differ from the empty canvas's) / computed by the sparse path, mean over frames; ms dense / sparse (first round)");
     for (i, l) in layers.iter().enumerate() {

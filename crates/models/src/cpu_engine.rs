@@ -562,30 +562,25 @@ impl HostUp {
 }
 
 impl HostUp {
-    /// [`HostUp::forward`] on a span of input pixels per input row (`spans[y]`: columns
-    /// `a..=b`, or `None`): their s x s output pixels are written, the rest of `neck` is left as
-    /// it is. Rows in parallel, each one product straight from the map (no gather).
-    pub fn forward_spans(&self, x: &Padded, spans: &[Option<(usize, usize)>], neck: &mut [f32], (wn, ctot, off): (usize, usize, usize)) {
+    /// Output row `y`, columns `a..=b`, of relu(deconv(x)): written channels-last into
+    /// `dst` ([(b - a + 1), ctot], channels `off..off + cout`). Only the weights of the output
+    /// sub-row `y % s` take part (one product of the input row's pixels that reach `a..=b`);
+    /// `tmp` is scratch space.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_row(&self, x: &Padded, y: usize, (a, b): (usize, usize), dst: &mut [f32], (ctot, off): (usize, usize), tmp: &mut Vec<f32>) {
         assert_eq!(x.c, self.cin, "host engine: deconv input channels");
-        assert_eq!(spans.len(), x.h, "host engine: one span per input row");
-        let (s, cout, n) = (self.s, self.cout, self.s * self.s * self.cout);
-        neck.par_chunks_mut(s * wn * ctot).zip(spans).enumerate().for_each(|(y, (dst, span))| {
-            let Some((a, b)) = *span else { return };
-            let m = b + 1 - a;
-            let (mut tmp, res) = TASK_BLOCKS.take();
-            tmp.resize(m * n, 0.0);
-            matmul((m, n, self.cin), &mut tmp, View::rows(0, n), false, &x.data, View::rows(x.at(y, a), self.cin), &self.w, View::rows(0, n), Parallelism::None);
-            for (k, xx) in (a..=b).enumerate() {
-                let src_px = &tmp[k * n..][..n];
-                for i in 0..s {
-                    for j in 0..s {
-                        let at = (i * wn + xx * s + j) * ctot + off;
-                        bias_relu(&mut dst[at..at + cout], &src_px[(i * s + j) * cout..][..cout], &self.b);
-                    }
-                }
-            }
-            TASK_BLOCKS.set((tmp, res));
-        });
+        let (s, cout) = (self.s, self.cout);
+        let (yi, i) = (y / s, y % s);
+        let (xa, xb) = (a / s, b / s);
+        let (m, n) = (xb + 1 - xa, s * cout);
+        tmp.resize(m * n, 0.0);
+        let w = View::rows(i * s * cout, s * s * cout);
+        matmul((m, n, self.cin), tmp, View::rows(0, n), false, &x.data, View::rows(x.at(yi, xa), self.cin), &self.w, w, Parallelism::None);
+        for xo in a..=b {
+            let (k, j) = (xo / s - xa, xo % s);
+            let at = (xo - a) * ctot + off;
+            bias_relu(&mut dst[at..at + cout], &tmp[k * n + j * cout..][..cout], &self.b);
+        }
     }
 }
 

@@ -85,6 +85,11 @@ impl Scratch {
     }
 }
 
+thread_local! {
+    /// One neck row's channels and a chunk's products, per thread (sparse neck and head).
+    static ROW_BLOCKS: std::cell::Cell<(Vec<f32>, Vec<f32>)> = const { std::cell::Cell::new((Vec::new(), Vec::new())) };
+}
+
 /// One backbone conv of a profiled forward ([`HostNet::forward_profiled`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct ConvProfile {
@@ -104,6 +109,8 @@ pub struct ConvProfile {
 pub struct Profile {
     pub pfn_ms: f64,
     pub convs: Vec<ConvProfile>,
+    /// The neck's time; on the sparse path the neck and the head run fused, by rows, and this
+    /// is both (`head_ms` 0).
     pub neck_ms: f64,
     pub head_ms: f64,
     pub neck_macs: u64,
@@ -333,10 +340,13 @@ impl HostNet {
 
         let t = std::time::Instant::now();
         let neck_buf = std::mem::take(&mut scratch.neck);
-        // the sparse neck and head leave the neck map stale where no pillar reaches: the
-        // intermediates (parity checks) are the dense ones
+        // the sparse path never builds the neck map: the intermediates (parity checks) are the
+        // dense ones
         let (neck, head, head_active, neck_ms) = match (&empty, &block_act, keep.is_none()) {
-            (Some(e), Some(acts), true) => self.neck_head_sparse(&backbone_out, acts, e, neck_buf),
+            (Some(e), Some(acts), true) => {
+                let (head, frac) = self.neck_head_sparse(&backbone_out, acts, e);
+                (neck_buf, head, frac, ms(t))
+            }
             _ => {
                 let outs: Vec<&Padded> = backbone_out.iter().collect();
                 let (neck, [hn, wn], ctot) = self.neck_dense(&outs, neck_buf, &mut scratch.up);
@@ -389,18 +399,20 @@ impl HostNet {
         (neck, [hn, wn], ctot)
     }
 
-    /// The neck and the head where the pillars reach: a head pixel where one of the chunks'
-    /// input pixels is active (`acts`: each block output's activity); the neck on each row's
-    /// span of such pixels (the backbone's maps are whole, computed or copied, so any pixel of
-    /// the neck is right), the head on row blocks' ranges of them, copied from the empty canvas
-    /// elsewhere. Returns the neck map (stale outside the spans), the head, the fraction of head
-    /// pixels the pillars reach and the neck's time (ms).
-    fn neck_head_sparse(&self, outs: &[Padded], acts: &[Activity], e: &EmptyCanvas, mut neck: Vec<f32>) -> (Vec<f32>, HeadMaps, f64, f64) {
-        let t = std::time::Instant::now();
+    /// The neck and the head where the pillars reach, fused by rows: a head pixel where one of
+    /// the chunks' input pixels is active (`acts`: each block output's activity). Per neck row,
+    /// its span from the first to the last such pixel: the neck's chunks on it (the backbone's
+    /// maps are whole, computed or copied, so any neck pixel is right), then the head on it,
+    /// while the row is in cache (the 384-channel neck map is never written); the head copied
+    /// from the empty canvas elsewhere (also inside the spans). Returns the head and the
+    /// fraction of its pixels the pillars reach.
+    fn neck_head_sparse(&self, outs: &[Padded], acts: &[Activity], e: &EmptyCanvas) -> (HeadMaps, f64) {
         let (hn, wn) = (outs[0].h * self.ups[0].s, outs[0].w * self.ups[0].s);
         let ctot: usize = self.ups.iter().map(|u| u.cout).sum();
-        neck.resize(hn * wn * ctot, 0.0);
-        let mut on = vec![false; hn * wn];
+        let nrows: usize = self.head_rows.iter().sum();
+        let hw = hn * wn;
+        assert_eq!(e.head.len(), nrows * hw, "host engine: the empty canvas's head");
+        let mut on = vec![false; hw];
         for (u, a) in self.ups.iter().zip(acts) {
             assert_eq!((a.h * u.s, a.w * u.s), (hn, wn), "host engine: neck chunks of different sizes");
             on.par_chunks_mut(wn).enumerate().for_each(|(y, row)| {
@@ -409,63 +421,48 @@ impl HostNet {
                 }
             });
         }
-        // per neck row, its first and last pixel to compute
-        let rows: Vec<Option<(usize, usize)>> = on.chunks(wn).map(|r| Some((r.iter().position(|&v| v)?, r.iter().rposition(|&v| v)?))).collect();
-        let mut off = 0;
-        for (u, x) in self.ups.iter().zip(outs) {
-            // an input row's span covers its s output rows' spans
-            let spans: Vec<Option<(usize, usize)>> = (0..x.h)
-                .map(|y| {
-                    rows[y * u.s..(y + 1) * u.s].iter().flatten().fold(None, |acc: Option<(usize, usize)>, &(a, b)| {
-                        let (a, b) = (a / u.s, b / u.s);
-                        Some(acc.map_or((a, b), |(p, q)| (p.min(a), q.max(b))))
-                    })
-                })
-                .collect();
-            u.forward_spans(x, &spans, &mut neck, (wn, ctot, off));
-            off += u.cout;
-        }
-        let neck_ms = t.elapsed().as_secs_f64() * 1e3;
-        let head = self.head_on(&neck, [hn, wn], ctot, &on, &rows, &e.head);
-        let frac = on.iter().filter(|&&v| v).count() as f64 / (hn * wn).max(1) as f64;
-        (neck, head, frac, neck_ms)
-    }
-
-    /// The head where `on` (its per-row spans `rows`), from the neck map; the others copied from
-    /// `empty` (the head's maps on the empty canvas, stacked). By blocks of HEAD_BLOCK rows, one
-    /// product over the flat range from the block's first to its last pixel to compute: the
-    /// pixels inside that range but off (their neck pixels are stale) are copied back after it.
-    fn head_on(&self, neck: &[f32], [hn, wn]: [usize; 2], ctot: usize, on: &[bool], rows: &[Option<(usize, usize)>], empty: &[f32]) -> HeadMaps {
-        const HEAD_BLOCK: usize = 16;
-        let hw = hn * wn;
-        let nrows: usize = self.head_rows.iter().sum();
-        assert_eq!(empty.len(), nrows * hw, "host engine: the empty canvas's head");
-        let mut out = empty.to_vec();
-        let ranges: Vec<(usize, usize)> = (0..hn)
-            .step_by(HEAD_BLOCK)
-            .filter_map(|y0| {
-                let y1 = (y0 + HEAD_BLOCK).min(hn);
-                let first = (y0..y1).find_map(|y| rows[y].map(|(a, _)| y * wn + a))?;
-                let last = (y0..y1).rev().find_map(|y| rows[y].map(|(_, b)| y * wn + b))?;
-                Some((first, last + 1))
+        let spans: Vec<(usize, usize, usize)> =
+            on.chunks(wn).enumerate().filter_map(|(y, r)| Some((y, r.iter().position(|&v| v)?, r.iter().rposition(|&v| v)?))).collect();
+        // per span: the head's values [rows, len] (bias added)
+        let parts: Vec<Vec<f32>> = spans
+            .par_iter()
+            .map(|&(y, a, b)| {
+                let len = b + 1 - a;
+                let (mut seg, mut tmp) = ROW_BLOCKS.take();
+                seg.resize(len * ctot, 0.0);
+                let mut off = 0;
+                for (u, x) in self.ups.iter().zip(outs) {
+                    u.forward_row(x, y, (a, b), &mut seg, (ctot, off), &mut tmp);
+                    off += u.cout;
+                }
+                // part [rows, len] = W [rows, C] * seg^T [C, len]
+                let mut part = vec![0.0f32; nrows * len];
+                let rhs = View { off: 0, rs: 1, cs: ctot };
+                matmul((nrows, len, ctot), &mut part, View::rows(0, len), false, &self.head_w, View::rows(0, ctot), &seg, rhs, Parallelism::None);
+                part.chunks_mut(len).zip(&self.head_b).for_each(|(r, &bias)| r.iter_mut().for_each(|v| *v += bias));
+                ROW_BLOCKS.set((seg, tmp));
+                part
             })
             .collect();
-        for &(p0, p1) in &ranges {
-            // out[:, p0..p1] = W [rows, C] * neck[p0..p1]^T
-            let rhs = View { off: p0 * ctot, rs: 1, cs: ctot };
-            matmul((nrows, p1 - p0, ctot), &mut out, View { off: p0, rs: hw, cs: 1 }, false, &self.head_w, View::rows(0, ctot), neck, rhs, Parallelism::Rayon(0));
-        }
-        out.par_chunks_mut(hw).zip(empty.par_chunks(hw)).zip(&self.head_b).for_each(|((r, e), &b)| {
-            for &(p0, p1) in &ranges {
-                for p in p0..p1 {
-                    r[p] = if on[p] { r[p] + b } else { e[p] };
+        // the span's pixels the pillars do not reach keep the empty canvas's values exactly
+        // (computed, they would differ by rounding and reorder its runs of equal scores)
+        let mut out = e.head.clone();
+        out.par_chunks_mut(hw).enumerate().for_each(|(r, dst)| {
+            for (&(y, a, b), part) in spans.iter().zip(&parts) {
+                let len = b + 1 - a;
+                let p0 = y * wn + a;
+                for (k, &v) in part[r * len..(r + 1) * len].iter().enumerate() {
+                    if on[p0 + k] {
+                        dst[p0 + k] = v;
+                    }
                 }
             }
         });
         let [a, b, _] = self.head_rows;
         let dir = out.split_off((a + b) * hw);
         let reg = out.split_off(a * hw);
-        HeadMaps { cls_score: out, bbox_pred: reg, dir_cls_pred: dir, h: hn, w: wn }
+        let frac = on.iter().filter(|&&v| v).count() as f64 / hw.max(1) as f64;
+        (HeadMaps { cls_score: out, bbox_pred: reg, dir_cls_pred: dir, h: hn, w: wn }, frac)
     }
 
     /// The head's maps [rows, hn * wn] from the channels-last neck map.
