@@ -37,17 +37,11 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Random shifts in [-0.5, 0.5) for the backbone's and neck's BatchNorms.
 fn shift_norms(net: &mut PointPillarsNet, device: &Device) {
-    let mut s = 0x9E37_79B9_7F4A_7C15u64;
     let layers = net.backbone.blocks.iter_mut().flatten().chain(net.neck.deblocks.iter_mut().flatten());
-    for layer in layers {
+    for (i, layer) in layers.enumerate() {
         if let Layer::Norm(bn) = layer {
             let c = bn.beta.val().dims()[0];
-            let v: Vec<f32> = (0..c)
-                .map(|_| {
-                    s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                    (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-                })
-                .collect();
+            let v: Vec<f32> = testdata::uniform(c, i as u64).iter().map(|v| 0.5 * v).collect();
             bn.beta = Param::from_tensor(Tensor::<1>::from_data(TensorData::new(v, [c]), device));
         }
     }

@@ -6,15 +6,7 @@
 use models::cpu_engine::sparse::{empty_maps, Activity};
 use models::cpu_engine::{Epilogue, HostConv, Padded};
 
-fn values(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
-}
+use testdata::uniform as values;
 
 /// A chain of ReLU convs (stride 2, then Winograd-sized and small stride-1 maps) on maps that are
 /// zero but for a few pixels: the sparse path gives the dense path's values everywhere (within

@@ -52,3 +52,16 @@ pub fn rel_err(a: &[f32], b: &[f32]) -> (f64, f64) {
     }
     (if m > 0.0 { d / m } else { d }, d)
 }
+
+/// `n` deterministic values in [-1, 1) from `seed` (a 64-bit LCG's top 24 bits): the same inputs
+/// and weights in every run, without a random-number crate.
+pub fn uniform(n: usize, seed: u64) -> Vec<f32> {
+    let step = |s: u64| s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut s = step(seed);
+    (0..n)
+        .map(|_| {
+            s = step(s);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}

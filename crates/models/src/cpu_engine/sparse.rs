@@ -89,11 +89,16 @@ impl Activity {
             .collect()
     }
 
+
     /// The fraction of `t` x `t` tiles that hold an active pixel.
     pub fn tile_fraction(&self, t: usize) -> f64 {
-        let tiles = self.tiles(t);
-        tiles.iter().map(Vec::len).sum::<usize>() as f64 / (tiles.len() * self.w.div_ceil(t)).max(1) as f64
+        tile_share(&self.tiles(t), self.w.div_ceil(t))
     }
+}
+
+/// The fraction of tiles listed in `tiles` (per tile row, its active columns) of rows `tw` wide.
+fn tile_share(tiles: &[Vec<usize>], tw: usize) -> f64 {
+    tiles.iter().map(Vec::len).sum::<usize>() as f64 / (tiles.len() * tw).max(1) as f64
 }
 
 /// The pixels of `out` that `written` marks (all of them without it) and `computed` does not,
@@ -147,16 +152,17 @@ impl HostConv {
         assert_eq!((act.h, act.w), (x.h, x.w), "host engine: the input's activity");
         assert!(written.is_none_or(|w| (w.h, w.w) == (oh, ow)), "host engine: the output's written pixels");
         let act = act.through_conv(self.k, self.stride);
-        let computed = match (&self.wino, self.uses_winograd(x), self.stride) {
-            (Some(u), true, _) if self.sparse_work(x, &act) < 1.0 => {
-                let tiles = act.tiles(winograd::TILE);
-                let t = winograd::TILE;
+        // the tile lists once: what decides the path is also what the path computes
+        let t = winograd::TILE;
+        let tiles = (self.wino.is_some() && self.uses_winograd(x)).then(|| act.tiles(t));
+        let computed = match (&self.wino, &tiles, self.stride) {
+            (Some(u), Some(tiles), _) if tile_share(tiles, ow.div_ceil(t)) <= DENSE_ABOVE => {
                 let computed = Activity { h: oh, w: ow, px: (0..oh * ow).map(|p| tiles[p / ow / t].binary_search(&(p % ow / t)).is_ok()).collect() };
                 restore(&mut out, empty, written, &computed);
-                winograd::forward_tiles(u, &self.b, x, &mut out, Epilogue::Relu, &tiles);
+                winograd::forward_tiles(u, &self.b, x, &mut out, Epilogue::Relu, tiles);
                 computed
             }
-            (_, false, 2) => {
+            (_, None, 2) => {
                 restore(&mut out, empty, written, &act);
                 self.im2col_active(x, &mut out, &act);
                 act.clone()

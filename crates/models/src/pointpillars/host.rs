@@ -160,19 +160,9 @@ impl HostNet {
         Ok(HostNet { sparse: true, empty: Mutex::default(), scratch: Mutex::default(), pfn, blocks, ups, head_w: f.head.weight.clone(), head_b: f.head.bias.clone(), head_rows: f.head.rows })
     }
 
-    /// The same network with the sparse backbone on or off (the dense path computes every conv on
-    /// the whole map: for comparisons).
-    pub fn with_sparse(mut self, sparse: bool) -> Self {
-        self.sparse = sparse;
-        self
-    }
-
+    /// The sparse path on or off (off: every conv on the whole map, for comparisons).
     pub fn set_sparse(&mut self, sparse: bool) {
         self.sparse = sparse;
-    }
-
-    pub fn is_sparse(&self) -> bool {
-        self.sparse
     }
 
     /// The network on an empty canvas of ny x nx cells (see [`HostNet::empty`]).
