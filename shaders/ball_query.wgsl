@@ -6,6 +6,11 @@
 // f32 arithmetic (fusion::sampling); products pass through `opaque` so that no multiply-add is
 // fused into an FMA.
 
+//
+// Two launchers: gpu::GpuSamplingOps (its own buffers) and models::point_kernels (Burn's
+// tensors, through cubecl, which binds storage buffers only: hence the params in one). Every
+// binding is read_write: cubecl may place two tensors in one wgpu buffer, and wgpu refuses a
+// buffer bound read-only and read-write in one dispatch.
 struct Params {
     batch: u32,
     n: u32,
@@ -13,14 +18,14 @@ struct Params {
     nsample: u32,
     min_r2: f32,    // min_radius * min_radius, rounded to f32 on the host
     max_r2: f32,
-    zero: u32,      // always 0; uniform, so the compiler cannot see it
+    zero: u32,      // always 0; a buffer value, so the compiler cannot see it
     total: u32,     // batch * m
 }
 
-@group(0) @binding(0) var<storage, read> points: array<f32>;         // [B, N, 3]
-@group(0) @binding(1) var<storage, read> centres: array<f32>;        // [B, M, 3]
+@group(0) @binding(0) var<storage, read_write> points: array<f32>;         // [B, N, 3]
+@group(0) @binding(1) var<storage, read_write> centres: array<f32>;        // [B, M, 3]
 @group(0) @binding(2) var<storage, read_write> out_idx: array<u32>;  // [B, M, nsample]
-@group(0) @binding(3) var<uniform> params: Params;
+@group(0) @binding(3) var<storage, read_write> params: Params;
 
 fn opaque(v: f32) -> f32 {
     return bitcast<f32>(bitcast<u32>(v) ^ params.zero);

@@ -12,21 +12,26 @@
 // Distances follow the CPU twin's f32 arithmetic; products pass through `opaque` (an XOR with a
 // runtime zero) so that no multiply-add is fused into an FMA.
 
+//
+// Two launchers: gpu::GpuSamplingOps (its own buffers) and models::point_kernels (Burn's
+// tensors, through cubecl, which binds storage buffers only: hence the params in one). Every
+// binding is read_write: cubecl may place two tensors in one wgpu buffer, and wgpu refuses a
+// buffer bound read-only and read-write in one dispatch.
 struct Params {
     batch: u32,
     n: u32,
     npoint: u32,
     block: u32,
-    zero: u32,      // always 0; uniform, so the compiler cannot see it
+    zero: u32,      // always 0; a buffer value, so the compiler cannot see it
     _pad0: u32,
     _pad1: u32,
     _pad2: u32,
 }
 
-@group(0) @binding(0) var<storage, read> points: array<f32>;         // [B, N, 3]
+@group(0) @binding(0) var<storage, read_write> points: array<f32>;         // [B, N, 3]
 @group(0) @binding(1) var<storage, read_write> temp: array<f32>;     // [B, N]
 @group(0) @binding(2) var<storage, read_write> out_idx: array<u32>;  // [B, npoint]
-@group(0) @binding(3) var<uniform> params: Params;
+@group(0) @binding(3) var<storage, read_write> params: Params;
 
 var<workgroup> best: array<f32, 1024>;
 var<workgroup> best_i: array<u32, 1024>;

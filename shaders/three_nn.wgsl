@@ -8,21 +8,26 @@
 // host turns it into +inf (mmcv's 1e40 in f32) with index 0. Distances follow the CPU twin's f32
 // arithmetic (fusion::sampling); products pass through `opaque` so that no FMA is fused.
 
+//
+// Two launchers: gpu::GpuSamplingOps (its own buffers) and models::point_kernels (Burn's
+// tensors, through cubecl, which binds storage buffers only: hence the params in one). Every
+// binding is read_write: cubecl may place two tensors in one wgpu buffer, and wgpu refuses a
+// buffer bound read-only and read-write in one dispatch.
 struct Params {
     batch: u32,
     n: u32,         // unknown points per batch element
     m: u32,         // known points per batch element
-    zero: u32,      // always 0; uniform, so the compiler cannot see it
+    zero: u32,      // always 0; a buffer value, so the compiler cannot see it
     total: u32,     // batch * n
     _pad0: u32,
     _pad1: u32,
     _pad2: u32,
 }
 
-@group(0) @binding(0) var<storage, read> unknown: array<f32>;    // [B, N, 3]
-@group(0) @binding(1) var<storage, read> known: array<f32>;      // [B, M, 3]
+@group(0) @binding(0) var<storage, read_write> unknown: array<f32>;    // [B, N, 3]
+@group(0) @binding(1) var<storage, read_write> known: array<f32>;      // [B, M, 3]
 @group(0) @binding(2) var<storage, read_write> out: array<u32>;  // [B, N, 6]
-@group(0) @binding(3) var<uniform> params: Params;
+@group(0) @binding(3) var<storage, read_write> params: Params;
 
 fn opaque(v: f32) -> f32 {
     return bitcast<f32>(bitcast<u32>(v) ^ params.zero);

@@ -40,13 +40,15 @@ pub struct BenchArgs {
 }
 
 /// The paper's speed table rows: (stage key, what it is).
-const STAGES: [(&str, &str); 8] = [
+const STAGES: [(&str, &str); 9] = [
     ("io", "I/O (calib, points, both PNGs)"),
     ("lidar", "voxelization + PointPillars"),
     ("rgb_both_views", "Faster R-CNN x2 (image_2, image_3)"),
     ("rgb_left_view", "Faster R-CNN (image_2)"),
     ("bbox_matching", "Bbox Matching"),
     ("detection_recovery", "Detection Recovery"),
+    // per batch (a frame's frustums are one batch); a frame without frustums has none
+    ("localizer", "of which the localizer (per batch)"),
     ("semantic_fusion", "Semantic Fusion"),
     ("fusion_other", "fusion: the rest (inputs, outputs)"),
 ];

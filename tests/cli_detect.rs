@@ -135,7 +135,7 @@ fn detect_gives_the_files_of_lidar_rgb_and_fuse() {
 fn bench_counts_the_device_reads() {
     let d = tempfile::tempdir().unwrap();
     let bench = |device: &str, json: &Path| {
-        let o = run(hlcf(&["bench", "--data", "data/sample", "--random-weights", "1", "--random-localizer", "none", "--frames", "1", "--device", device])
+        let o = run(hlcf(&["bench", "--data", "data/sample", "--random-weights", "1", "--random-localizer", "tiny", "--frames", "1", "--device", device])
             .args(["--lidar-model-config", &format!("{PP}/tiny_config.json"), "--lidar-keys", &format!("{PP}/tiny_keys.tsv")])
             .args(["--rgb-model-config", &format!("{FR}/tiny_config.json"), "--rgb-keys", &format!("{FR}/tiny_keys.tsv"), "--json"])
             .arg(json));
@@ -144,7 +144,7 @@ fn bench_counts_the_device_reads() {
         (String::from_utf8_lossy(&o.stdout).into_owned(), v)
     };
     let (_, cpu) = bench("cpu", &d.path().join("cpu.json"));
-    for stage in ["lidar", "rgb_both_views", "detection_recovery"] {
+    for stage in ["lidar", "rgb_both_views", "detection_recovery", "localizer"] {
         assert_eq!(cpu["stages"][stage]["device_reads_per_frame"].as_f64(), Some(0.0), "{stage}: {cpu}");
     }
     if !common::gpu_expected() {
@@ -154,10 +154,13 @@ fn bench_counts_the_device_reads() {
     assert!(table.contains("device reads / frame"), "{table}");
     // PointPillars: the head's three maps in one read. Faster R-CNN, both views as one batch:
     // every RPN level of both in one read, then per view the RoI head's two outputs in one
-    // (both suppressions on the host)
+    // (both suppressions on the host). The localizer, its point kernels on the network's
+    // device: the logits for the object draw, then the outputs, per batch of frustums.
     let reads = |stage: &str| gpu["stages"][stage]["device_reads_per_frame"].as_f64().unwrap();
     assert_eq!(reads("lidar"), 1.0, "{gpu}");
     assert_eq!(reads("rgb_both_views"), 3.0, "{gpu}");
+    assert_eq!(reads("localizer"), 2.0, "{gpu}");
+    assert!(table.contains("of which the localizer (per batch)"), "{table}");
 }
 
 /// Monocular data (a root without image_3/, as many users download KITTI): `detect` runs the left

@@ -76,7 +76,7 @@ impl GpuSamplingOps {
         let params = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("sampling params"),
             contents: &[0u8; 32],
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
         });
         let bufs = Buffers {
             a: Reusable::new("sampling points"),

@@ -26,6 +26,15 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, Error> {
         .map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))
 }
 
+/// An integer tensor's values on the host (one counted read on a GPU).
+pub fn to_ints<const D: usize>(t: burn::tensor::Tensor<D, burn::tensor::Int>) -> Result<Vec<i64>, Error> {
+    if t.device() != burn::tensor::Device::flex() {
+        gpu::count_device_read();
+    }
+    let data = t.try_into_data().map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))?;
+    data.convert::<i64>().try_into_vec::<i64>().map_err(|e| Error::Backend(format!("reading a tensor back: {e:?}")))
+}
+
 /// Several float tensors' values on the host with ONE read of device memory: flattened and
 /// concatenated on their device, read, then split (each read from a GPU is a synchronisation,
 /// so outputs needed together come back together).

@@ -19,12 +19,13 @@ pub mod faster_rcnn;
 pub mod fold;
 pub mod frustum_pointnet;
 pub mod layers;
+pub mod point_kernels;
 pub mod pointpillars;
 mod simd;
 pub mod weights;
 
 pub use device::{burn_device_on, guarded, in_guarded_stage};
-pub use engine::{to_vec, to_vecs, Engine};
+pub use engine::{to_ints, to_vec, to_vecs, Engine};
 pub use pointpillars::{PointPillars, PointPillarsConfig};
 
 use std::path::Path;

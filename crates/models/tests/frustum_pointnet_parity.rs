@@ -9,6 +9,7 @@ mod common;
 
 use burn::tensor::{Device, Tensor};
 use common::{read_safetensors, rel_err, St};
+use models::frustum_pointnet::PointOps;
 use point_ops::sampling::{CpuSamplingOps, SamplingOps};
 use models::frustum_pointnet::{decode, FrustumPointNet, FrustumPointNetConfig, ReplayDraws};
 use std::collections::BTreeMap;
@@ -105,16 +106,17 @@ fn check(device: &Device, ops: Arc<dyn SamplingOps + Send + Sync>, dev: &str, ke
     // Segmentation backbone: the sampled points exactly, the features within the tolerance.
     let mut composed: Vec<Vec<u32>> = (0..b).map(|_| (0..out.levels[0].n as u32).collect()).collect();
     for (k, lv) in out.levels.iter().enumerate() {
-        if k > 0 && !lv.fps.is_empty() {
+        let fps = lv.fps_indices().expect("fps indices");
+        if k > 0 && !fps.is_empty() {
             let np = lv.n;
             for (bi, c) in composed.iter_mut().enumerate() {
-                *c = lv.fps[bi * np..(bi + 1) * np].iter().map(|&i| c[i as usize]).collect();
+                *c = fps[bi * np..(bi + 1) * np].iter().map(|&i| c[i as usize]).collect();
             }
             let theirs: Vec<u32> = rows_u32(&t[&format!("sa_indices.{k}")]).concat();
             assert_eq!(composed.concat(), theirs, "{dev}: level {k}: farthest point sampling chose other points");
         }
-        if let Some((xyz, _)) = &lv.xyz {
-            let ours: Vec<f32> = xyz.iter().flatten().copied().collect();
+        if let Some(xyz) = &lv.xyz {
+            let ours = host(xyz.t.clone());
             assert_eq!(ours, t[&format!("sa_xyz.{k}")].to_f32(), "{dev}: sa_xyz.{k}");
         }
         let ours = host(lv.feats.clone().unwrap());
@@ -218,13 +220,14 @@ fn missing_or_misshaped_weights_are_named() {
 }
 
 /// The same modules (the tiny layout, identical random weights, BatchNorm statistics set to
-/// non-trivial values) on wgpu with the GPU sampling ops and on flex with their CPU twin, on the
-/// fixture's real frustums with seeded draws: the same farthest-point choices (so the same
-/// masks and draws) and every output within 1e-4. With the release parity on flex above, this ties wgpu to
-/// the release.
+/// non-trivial values) on wgpu with the point kernels on Burn's device (as `hlcf fuse` runs
+/// them) and on flex with their CPU twin, on the fixture's real frustums with seeded draws: the
+/// same farthest-point choices (so the same masks and draws), every output within 1e-4, and two
+/// reads of device memory for the boxes (the mask, the outputs). With the release parity on
+/// flex above, this ties wgpu to the release.
 #[test]
 fn tiny_network_gives_the_same_outputs_on_wgpu_and_flex() {
-    let Some((ctx, device)) = common::wgpu_context() else { return };
+    let Some((_ctx, device)) = common::wgpu_context() else { return };
     let cfg = FrustumPointNetConfig::tiny();
     let flex = Device::flex();
     let cpu = FrustumPointNet::new_random(cfg.clone(), &flex, Arc::new(CpuSamplingOps)).unwrap();
@@ -251,7 +254,7 @@ fn tiny_network_gives_the_same_outputs_on_wgpu_and_flex() {
         }
     }
     std::fs::write(&path, common::safetensors_bytes(&tensors)).unwrap();
-    let load = |d: &Device, ops: Arc<dyn SamplingOps + Send + Sync>| {
+    let load = |d: &Device, ops: PointOps| {
         use burn::store::{ModuleSnapshot, SafetensorsStore};
         let mut net = models::frustum_pointnet::FrustumPointNetNet::init(&cfg, d);
         let mut store = SafetensorsStore::from_file(&path);
@@ -259,19 +262,22 @@ fn tiny_network_gives_the_same_outputs_on_wgpu_and_flex() {
         FrustumPointNet::from_modules(cfg.clone(), net, d, ops).unwrap()
     };
     // the GPU as a GPU user runs it: the network on wgpu, the PointNet++ point ops (farthest
-    // point sampling, ball query, three-NN) in WGSL on the same device
-    let gpu_ops = Arc::new(gpu::GpuSamplingOps::new(ctx));
-    let (a, b) = (load(&flex, Arc::new(CpuSamplingOps)), load(&device, gpu_ops.clone()));
+    // point sampling, ball query, three-NN) in WGSL on the same device, on its tensors
+    let (a, b) = (load(&flex, Arc::new(CpuSamplingOps).into()), load(&device, PointOps::Device));
     let f = fixture(Some(&WGPU_SUBSET));
     let frustums: Vec<&[[f32; 5]]> = f.frustums.iter().map(|v| v.as_slice()).collect();
     let run = |m: &FrustumPointNet| {
         let mut draws = models::frustum_pointnet::SeededDraws::new(7);
         m.forward(&frustums, f.one_hot.clone(), &mut draws).expect("forward")
     };
-    let (x, y) = (run(&a), run(&b));
-    assert_eq!(gpu_ops.fallbacks(), 0, "the GPU sampling ops fell back to their CPU twin");
+    let x = run(&a);
+    let before = gpu::device_reads();
+    let y = run(&b);
+    let boxes = models::frustum_pointnet::predictions(&cfg, y.clone(), frustums.len()).expect("boxes");
+    assert_eq!(gpu::device_reads() - before, 2, "device reads of one batch's boxes (the mask, the outputs)");
+    assert_eq!(boxes.len(), frustums.len());
     for (k, (p, q)) in x.levels.iter().zip(&y.levels).enumerate() {
-        assert_eq!(p.fps, q.fps, "level {k}: farthest point sampling chose other points on the GPU");
+        assert_eq!(p.fps_indices().unwrap(), q.fps_indices().unwrap(), "level {k}: farthest point sampling chose other points on the GPU");
     }
     assert_eq!(x.mask, y.mask, "object masks");
     assert_eq!(x.object_points, y.object_points, "the same draws");

@@ -197,6 +197,10 @@ impl<'a> Detector<'a> {
         times.add_ms("bbox_matching", m);
         times.add_ms("semantic_fusion", s);
         times.add_ms("detection_recovery", r);
+        for (ms, reads) in self.nets.localizer_batches() {
+            times.add_ms("localizer", ms);
+            times.add_reads("localizer", reads);
+        }
         times.add_ms("fusion_other", (total - m - s - r).max(0.0));
         Ok(FrameOut { fused, lidar, views, view_errors })
     }

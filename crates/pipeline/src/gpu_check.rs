@@ -193,7 +193,7 @@ pub fn faster_rcnn(a: &CheckSettings, root: &kitti::KittiRoot, gpu: &Device) -> 
     Ok(Report { name: "Faster R-CNN (both views)", maps, boxes: (n_c, n_g, lost), boxes_judged: false, cold_ms: cold, warm_ms: warm, cpu_ms })
 }
 
-pub fn localizer(a: &CheckSettings, root: &kitti::KittiRoot, ctx: &Arc<gpu::GpuContext>, gpu: &Device) -> Result<Report> {
+pub fn localizer(a: &CheckSettings, root: &kitti::KittiRoot, _ctx: &Arc<gpu::GpuContext>, gpu: &Device) -> Result<Report> {
     use models::frustum_pointnet::{FrustumPointNet, SeededDraws};
     let cfg = crate::localizer::localizer_config(&a.localizer_net)?;
     let bytes = crate::localizer::random_localizer_bytes(&cfg, a.seed)?;
@@ -209,15 +209,13 @@ pub fn localizer(a: &CheckSettings, root: &kitti::KittiRoot, ctx: &Arc<gpu::GpuC
     let what = format!("random weights (seed {})", a.seed);
     let cpu = FrustumPointNet::load_bytes(cfg.clone(), bytes.clone(), &what, &Device::flex(), Arc::new(point_ops::sampling::CpuSamplingOps))
         .map_err(|e| crate::panics::with_quiet(e.into()))?;
-    let gpu_ops = Arc::new(gpu::GpuSamplingOps::new(ctx.clone()));
-    let gpu_net = FrustumPointNet::load_bytes(cfg.clone(), bytes, &what, gpu, gpu_ops.clone()).map_err(|e| crate::panics::with_quiet(e.into()))?;
+    // as `hlcf fuse` runs it on a GPU: the point kernels on the network's own device
+    let gpu_net = FrustumPointNet::load_bytes(cfg.clone(), bytes, &what, gpu, models::frustum_pointnet::PointOps::Device)
+        .map_err(|e| crate::panics::with_quiet(e.into()))?;
     let run = |m: &FrustumPointNet, seed: u64| m.forward(&frustums, one_hot.clone(), &mut SeededDraws::new(seed)).map_err(|e| crate::panics::with_quiet(e.into()));
     let (cold, warm, _) = timed(a.warm_runs, |k| run(&gpu_net, k as u64 + 1))?;
     let (_, cpu_ms, _) = timed(a.warm_runs, |k| run(&cpu, k as u64 + 1))?;
     let (x, y) = (run(&cpu, 0)?, run(&gpu_net, 0)?);
-    if gpu_ops.fallbacks() > 0 {
-        bail!("the GPU sampling ops fell back to the CPU {} times", gpu_ops.fallbacks());
-    }
     let v = |t: &burn::tensor::Tensor<2>| models::to_vec(t.clone());
     let mut maps = vec![("object mask (points that differ)".to_string(), x.mask.iter().zip(&y.mask).filter(|(p, q)| p != q).count() as f64)];
     for (name, p, q) in [

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// The Frustum PointNet localizer from `path` (safetensors, or the release's `.pth` converted in
-/// memory), on `ctx`'s GPU with the GPU point ops, or on the CPU with their CPU twin.
+/// memory), on `ctx`'s GPU with the point kernels on its device, or on the CPU with their CPU twin.
 pub fn frustum_localizer(
     path: &Path,
     ctx: Option<&Arc<gpu::GpuContext>>,
@@ -23,7 +23,7 @@ pub fn frustum_localizer(
 }
 
 /// A Frustum PointNet localizer of layout `cfg` from safetensors bytes (`what` names them), on
-/// `ctx`'s GPU with the GPU point ops, or on the CPU with their CPU twin.
+/// `ctx`'s GPU with the point kernels on its device, or on the CPU with their CPU twin.
 pub fn frustum_localizer_from_bytes(
     cfg: models::frustum_pointnet::FrustumPointNetConfig,
     bytes: Vec<u8>,
@@ -32,9 +32,10 @@ pub fn frustum_localizer_from_bytes(
     choice: DeviceChoice,
 ) -> Result<models::frustum_pointnet::FrustumPointNet> {
     let device = burn_device_on(ctx, choice)?;
-    let ops: Arc<dyn point_ops::sampling::SamplingOps + Send + Sync> = match ctx.filter(|_| is_gpu(&device)) {
-        Some(ctx) => Arc::new(gpu::GpuSamplingOps::new(ctx.clone())),
-        None => Arc::new(point_ops::sampling::CpuSamplingOps),
+    // on a GPU the point kernels run on the network's own device: a forward reads back twice
+    let ops = match is_gpu(&device) {
+        true => models::frustum_pointnet::PointOps::Device,
+        false => Arc::new(point_ops::sampling::CpuSamplingOps).into(),
     };
     let loc = FrustumPointNet::load_bytes(cfg, bytes, what, &device, ops)
         .map_err(|e| crate::panics::with_quiet(e.into()))?;

@@ -83,7 +83,39 @@ struct CpuTwin {
 struct Models {
     pp: models::PointPillars,
     frcnn: FasterRcnn,
-    loc: Box<dyn Localizer>,
+    loc: Measured,
+}
+
+/// A localizer whose batches are measured (wall time, device reads): the benchmark's
+/// localizer row, the part of Detection Recovery the network takes.
+pub struct Measured {
+    inner: Box<dyn Localizer>,
+    batches: std::sync::Mutex<Vec<(f64, u64)>>,
+}
+
+impl Measured {
+    fn new(inner: Box<dyn Localizer>) -> Self {
+        Measured { inner, batches: Default::default() }
+    }
+
+    /// The (ms, device reads) of each batch since the last call.
+    pub fn take_batches(&self) -> Vec<(f64, u64)> {
+        std::mem::take(&mut *self.batches.lock().unwrap_or_else(|e| e.into_inner()))
+    }
+}
+
+impl Localizer for Measured {
+    fn localize(&self, frustum: &fusion::localizer::Frustum) -> Result<Option<geometry::Box3d>, String> {
+        Ok(self.localize_batch(std::slice::from_ref(frustum))?.pop().flatten())
+    }
+
+    fn localize_batch(&self, frustums: &[fusion::localizer::Frustum]) -> Result<Vec<Option<geometry::Box3d>>, String> {
+        let (t, r) = (std::time::Instant::now(), gpu::device_reads());
+        let out = self.inner.localize_batch(frustums);
+        let took = (t.elapsed().as_secs_f64() * 1e3, gpu::device_reads() - r);
+        self.batches.lock().unwrap_or_else(|e| e.into_inner()).push(took);
+        out
+    }
 }
 
 /// Load the networks of `a` (or random weights, by `source`) on `device` (the GPU of `gpu`, or the
@@ -107,7 +139,7 @@ fn load_models(
     let (rgb_bytes, rgb_what) =
         net_weights(source, a.rgb_weights.as_deref(), "--rgb-weights", contract_of(&rgb_config), a.rgb_keys.as_deref())?;
     let frcnn = FasterRcnn::load_bytes(rgb_config, rgb_bytes, &rgb_what, device).map_err(|e| with_quiet(e.into()))?;
-    let loc = load_localizer(a.localizer.as_deref(), source, gpu, choice)?;
+    let loc = Measured::new(load_localizer(a.localizer.as_deref(), source, gpu, choice)?);
     Ok(Models { pp, frcnn, loc })
 }
 
@@ -143,7 +175,7 @@ pub struct Networks {
     /// Our class of each Faster R-CNN label.
     pub classes: Vec<Class>,
     pub ops: Box<dyn point_ops::PointOps>,
-    pub loc: Box<dyn Localizer>,
+    loc: Measured,
     cpu_twin: Option<CpuTwin>,
     /// The networks on the CPU once the GPU failed (see [`CpuTwin`]); the reload is tried once.
     on_cpu: std::cell::OnceCell<Option<Models>>,
@@ -187,7 +219,16 @@ impl Networks {
 
     /// Detection Recovery's localizer: on the device, or on the CPU after a fallback.
     pub fn loc(&self) -> &dyn Localizer {
-        self.moved().map_or(self.loc.as_ref(), |n| n.loc.as_ref())
+        self.measured()
+    }
+
+    fn measured(&self) -> &Measured {
+        self.moved().map_or(&self.loc, |n| &n.loc)
+    }
+
+    /// The localizer's batches since the last call: (ms, device reads) each.
+    pub fn localizer_batches(&self) -> Vec<(f64, u64)> {
+        self.measured().take_batches()
     }
 
     /// Whether the networks were loaded on a GPU.

@@ -23,6 +23,10 @@ impl Timings {
     pub fn add_reads_since(&mut self, stage: &'static str, before: u64) {
         self.reads.entry(stage).or_default().push(gpu::device_reads() - before);
     }
+    /// `n` device reads of one run of `stage`.
+    pub fn add_reads(&mut self, stage: &'static str, n: u64) {
+        self.reads.entry(stage).or_default().push(n);
+    }
     /// A stage's times.
     pub fn get(&self, stage: &str) -> Option<&[f64]> {
         self.ms.get(stage).map(Vec::as_slice)

@@ -192,7 +192,7 @@ impl Trainer {
                 batch.n
             )));
         }
-        let f = self.net().forward(&self.config, batch, draws, ops, &self.device)?;
+        let f = self.net().forward(&self.config, batch, draws, models::frustum_pointnet::Sampler::Host(ops), &self.device)?;
         let terms = loss::loss(&self.config, &f, targets, kind);
         let scalar = |t: &Tensor<1>| -> f32 { t.clone().into_scalar() };
         let report_terms: Vec<(&'static str, f32)> = terms.named().iter().map(|(n, t)| (*n, scalar(t))).collect();

@@ -195,7 +195,7 @@ pub fn evaluate(
         let frustums: Vec<&[[f32; 5]]> = chunk.iter().map(|s| s.points.as_slice()).collect();
         let mut draws = SeededDraws::new(mix(seed, 2, k as u64));
         let b = Batch::draw(&frustums, chunk.iter().map(|s| s.class.one_hot()).collect(), cfg.max_points, &mut draws)?;
-        let f = net.forward(cfg, &b, &mut draws, ops, device)?;
+        let f = net.forward(cfg, &b, &mut draws, models::frustum_pointnet::Sampler::Host(ops), device)?;
         for (s, p) in chunk.iter().zip(predictions(cfg, f, chunk.len())?) {
             let iou = if p.bbox.is_finite() { iou_3d(&p.bbox, &s.target) } else { 0.0 };
             out.push((s.class, iou));

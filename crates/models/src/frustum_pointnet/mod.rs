@@ -12,23 +12,25 @@
 //! ```
 //!
 //! Host: the two random point draws (seeded, [`network::SeededDraws`]; replayable for parity
-//! tests), the point ops' indices (through [`SamplingOps`], CPU or GPU), and the decoding of
-//! the box net's output, in f32 as the release.
+//! tests), the point ops with [`PointOps::Host`] (through [`point_ops::sampling::SamplingOps`]),
+//! and the decoding of the box net's output, in f32 as the release. With [`PointOps::Device`]
+//! (wgpu) the point ops run on the device and a forward reads back twice: the segmentation
+//! logits (the object draw needs the mask) and the outputs.
 
 pub mod config;
 pub mod network;
+pub mod sampler;
 pub mod weights;
 
 pub use config::{FrustumPointNetConfig, SaLevel, SaScale};
 pub use network::{Batch, Forward, FrustumPointNetNet, PointDraws, ReplayDraws, SeededDraws};
+pub use sampler::{PointOps, Sampler};
 
 use crate::Error;
 use burn::tensor::Device;
 use fusion::localizer::{Frustum, Localizer};
-use point_ops::sampling::SamplingOps;
 use geometry::Box3d;
 use std::path::Path;
-use std::sync::Arc;
 
 /// A box decoded from the box net, in the frustum frame, with the bins it came from.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -73,24 +75,27 @@ pub fn decode(cfg: &FrustumPointNetConfig, seg_center: [f32; 3], tnet_center: [f
     }
 }
 
-/// The localizer on one device, with the point ops it uses (the GPU's with a wgpu device).
+/// The localizer on one device, with the point ops it uses: `Arc<impl SamplingOps>` (host
+/// coordinates) or [`PointOps::Device`] (the kernels on the network's wgpu device).
 pub struct FrustumPointNet {
     pub config: FrustumPointNetConfig,
     net: FrustumPointNetNet,
     device: Device,
-    ops: Arc<dyn SamplingOps + Send + Sync>,
+    ops: PointOps,
 }
 
 impl std::fmt::Debug for FrustumPointNet {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FrustumPointNet").field("config", &self.config).field("device", &self.device).finish_non_exhaustive()
+        f.debug_struct("FrustumPointNet").field("config", &self.config).field("device", &self.device).field("ops", &self.ops).finish_non_exhaustive()
     }
 }
 
 impl FrustumPointNet {
     /// Random weights (tests of shapes, benchmarks, the start of training).
-    pub fn new_random(config: FrustumPointNetConfig, device: &Device, ops: Arc<dyn SamplingOps + Send + Sync>) -> Result<Self, Error> {
+    pub fn new_random(config: FrustumPointNetConfig, device: &Device, ops: impl Into<PointOps>) -> Result<Self, Error> {
+        let ops = ops.into();
         config.validate()?;
+        ops.check(device)?;
         let net = FrustumPointNetNet::init(&config, device);
         Ok(FrustumPointNet { config, net, device: device.clone(), ops })
     }
@@ -100,14 +105,17 @@ impl FrustumPointNet {
         config: FrustumPointNetConfig,
         net: FrustumPointNetNet,
         device: &Device,
-        ops: Arc<dyn SamplingOps + Send + Sync>,
+        ops: impl Into<PointOps>,
     ) -> Result<Self, Error> {
+        let ops = ops.into();
         config.validate()?;
+        ops.check(device)?;
         Ok(FrustumPointNet { config, net, device: device.clone(), ops })
     }
 
     /// Weights from a safetensors file (`weights_convert --model frustum-pointnet-release`).
-    pub fn load(config: FrustumPointNetConfig, path: &Path, device: &Device, ops: Arc<dyn SamplingOps + Send + Sync>) -> Result<Self, Error> {
+    pub fn load(config: FrustumPointNetConfig, path: &Path, device: &Device, ops: impl Into<PointOps>) -> Result<Self, Error> {
+        let ops = ops.into();
         crate::guarded("Frustum PointNet loading", device, || {
             let mut me = Self::new_random(config, device, ops)?;
             weights::load_safetensors(&mut me.net, path)?;
@@ -121,8 +129,9 @@ impl FrustumPointNet {
         bytes: Vec<u8>,
         what: &str,
         device: &Device,
-        ops: Arc<dyn SamplingOps + Send + Sync>,
+        ops: impl Into<PointOps>,
     ) -> Result<Self, Error> {
+        let ops = ops.into();
         crate::guarded("Frustum PointNet loading", device, || {
             let mut me = Self::new_random(config, device, ops)?;
             weights::load_safetensors_bytes(&mut me.net, bytes, what)?;
@@ -138,12 +147,16 @@ impl FrustumPointNet {
         &self.device
     }
 
+    pub fn point_ops(&self) -> &PointOps {
+        &self.ops
+    }
+
     /// The forward on raw frustums (`(x, y, z, intensity, L)` in the frustum frame) with their
     /// one-hot vectors, drawing points with `draws`.
     pub fn forward(&self, frustums: &[&[[f32; 5]]], one_hot: Vec<[f32; 3]>, draws: &mut dyn PointDraws) -> Result<Forward, Error> {
         crate::guarded("Frustum PointNet forward", &self.device, || {
             let batch = Batch::draw(frustums, one_hot, self.config.max_points, draws)?;
-            self.net.forward(&self.config, &batch, draws, self.ops.as_ref(), &self.device)
+            self.net.forward(&self.config, &batch, draws, self.ops.sampler(), &self.device)
         })
     }
 

@@ -6,7 +6,7 @@
 //! Layout: every per-point tensor is channels-last, `[points, channels]` with the batch folded
 //! into the rows (batch-major), so each 1x1 conv is one matrix product and the grouping of
 //! PointNet++ is a row gather. The point ops (farthest point sampling, ball query, three-NN)
-//! run on the host or the GPU through [`point_ops::sampling::SamplingOps`]; their indices pick rows
+//! run on the host or on the network's device ([`super::sampler`]); their indices pick rows
 //! here. The same code runs inference (BatchNorm on running statistics) and training (on an
 //! autodiff device, BatchNorm on batch statistics, as PyTorch's `train()`).
 
@@ -20,7 +20,7 @@ use burn::nn::conv::{Conv1d, Conv1dConfig, Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use point_ops::sampling::{three_nn_sqrt, SamplingOps};
+use super::sampler::{Sampler, Xyz};
 
 /// mmcv's `ConvModule` with a 1x1 `Conv2d` (the SA and FP MLPs): conv, BN, ReLU.
 #[derive(Module, Debug)]
@@ -261,40 +261,44 @@ pub struct FrustumPointNetNet {
 pub struct Level {
     /// Points per batch element.
     pub n: usize,
-    /// Coordinates on the host (the point ops read them) and on the device; `None` after a
-    /// group-all level (mmcv's `GroupAll` has no output xyz).
-    pub xyz: Option<(Vec<[f32; 3]>, Tensor<2>)>,
+    /// Coordinates (with a host copy for host point ops); `None` after a group-all level
+    /// (mmcv's `GroupAll` has no output xyz).
+    pub xyz: Option<Xyz>,
     /// `[batch * n, C]`, `None` for a level without features.
     pub feats: Option<Tensor<2>>,
     /// The farthest point sampling indices that chose this level's points (into the previous
-    /// level, per batch element), batch-major.
-    pub fps: Vec<u32>,
+    /// level, per batch element), batch-major `[batch * n]`; `None` for an input or group-all
+    /// level.
+    pub fps: Option<Tensor<1, Int>>,
+}
+
+impl Level {
+    /// [`Level::fps`] on the host (empty where there is none): a device read.
+    pub fn fps_indices(&self) -> Result<Vec<u32>, Error> {
+        match &self.fps {
+            None => Ok(Vec::new()),
+            Some(t) => Ok(crate::engine::to_ints(t.clone())?.into_iter().map(|v| v as u32).collect()),
+        }
+    }
 }
 
 /// Largest grouped map built at once at inference (see [`PointSa::forward`]).
 pub const GROUP_BYTES: usize = 64 << 20;
 
 /// Row indices into a batch-major `[batch * n, C]` map: entry i of `idx` belongs to batch
-/// element `first + i / per` and picks its point `idx[i]`.
-fn rows_from(idx: &[u32], per: usize, n: usize, first: usize, device: &Device) -> Tensor<1, Int> {
-    let v: Vec<i64> = idx.iter().enumerate().map(|(i, &k)| ((first + i / per) * n + k as usize) as i64).collect();
-    Tensor::from_data(TensorData::new(v, [idx.len()]), device)
-}
-
+/// element `i / per` and picks its point `idx[i]`.
 fn rows(idx: &[u32], per: usize, n: usize, device: &Device) -> Tensor<1, Int> {
-    rows_from(idx, per, n, 0, device)
-}
-
-fn sampling(what: &str, e: impl std::fmt::Display) -> Error {
-    Error::Backend(format!("{what}: {e}"))
+    let v: Vec<i64> = idx.iter().enumerate().map(|(i, &k)| ((i / per) * n + k as usize) as i64).collect();
+    Tensor::from_data(TensorData::new(v, [idx.len()]), device)
 }
 
 impl PointSa {
     /// One set-abstraction level on `input` (`batch` elements).
-    pub fn forward(&self, cfg: &SaLevel, input: &Level, batch: usize, ops: &dyn SamplingOps) -> Result<Level, Error> {
-        let Some((xyz, xyz_t)) = &input.xyz else {
+    pub fn forward(&self, cfg: &SaLevel, input: &Level, batch: usize, ops: Sampler<'_>) -> Result<Level, Error> {
+        let Some(xyz) = &input.xyz else {
             return Err(Error::Config("a set-abstraction level after a group-all level".into()));
         };
+        let xyz_t = &xyz.t;
         let device = xyz_t.device();
         let n = input.n;
         let Some(np) = cfg.npoint else {
@@ -306,17 +310,14 @@ impl PointSa {
             let y = run_mlp(&self.mlps[0], x);
             let c = y.dims()[1];
             let y = y.reshape([batch, n, c]).max_dim(1).reshape([batch, c]);
-            return Ok(Level { n: 1, xyz: None, feats: Some(y), fps: Vec::new() });
+            return Ok(Level { n: 1, xyz: None, feats: Some(y), fps: None });
         };
-        let fps = ops.furthest_point_sample(xyz, batch, np).map_err(|e| sampling("farthest point sampling", e))?;
-        let new_xyz: Vec<[f32; 3]> = fps.iter().enumerate().map(|(i, &k)| xyz[(i / np) * n + k as usize]).collect();
-        let new_xyz_t = xyz_t.clone().select(0, rows(&fps, np, n, &device));
+        let picks = ops.furthest_point_sample(xyz, batch, n, np)?;
+        let new_xyz_t = picks.xyz.t.clone();
         let mut outs = Vec::with_capacity(cfg.scales.len());
         for (scale, layers) in cfg.scales.iter().zip(&self.mlps) {
             let ns = scale.nsample;
-            let idx = ops
-                .ball_query(xyz, &new_xyz, batch, 0.0, scale.radius, ns)
-                .map_err(|e| sampling("ball query", e))?;
+            let idx = ops.ball_query(xyz, &picks.xyz, batch, n, np, scale.radius, ns)?;
             // The grouped maps are the network's largest tensors (release: 128 centres x 128
             // samples x 128 channels per frustum). They go through in chunks of frustums that
             // keep each map under GROUP_BYTES (lavapipe binds at most 128 MiB). At inference
@@ -333,7 +334,7 @@ impl PointSa {
             };
             let group = |b0: usize| -> Tensor<2> {
                 let nb = chunk.min(batch - b0);
-                let gather = rows_from(&idx[b0 * np * ns..(b0 + nb) * np * ns], np * ns, n, b0, &device);
+                let gather = idx.clone().narrow(0, b0 * np * ns, nb * np * ns);
                 // QueryAndGroup: xyz relative to the centre, then the features
                 let grouped = xyz_t.clone().select(0, gather.clone()).reshape([nb * np, ns, 3]);
                 let centres = new_xyz_t.clone().narrow(0, b0 * np, nb * np).reshape([nb * np, 1, 3]);
@@ -356,7 +357,7 @@ impl PointSa {
             };
             outs.push(if pooled.len() == 1 { pooled.pop().expect("one chunk") } else { Tensor::cat(pooled, 0) });
         }
-        Ok(Level { n: np, xyz: Some((new_xyz, new_xyz_t)), feats: Some(Tensor::cat(outs, 1)), fps })
+        Ok(Level { n: np, xyz: Some(picks.xyz), feats: Some(Tensor::cat(outs, 1)), fps: Some(picks.local) })
     }
 }
 
@@ -369,31 +370,21 @@ impl PointFp {
         source_feats: Tensor<2>,
         target_feats: Option<Tensor<2>>,
         batch: usize,
-        ops: &dyn SamplingOps,
+        ops: Sampler<'_>,
     ) -> Result<Tensor<2>, Error> {
-        let Some((txyz, txyz_t)) = &target.xyz else {
+        let Some(txyz) = &target.xyz else {
             return Err(Error::Config("feature propagation to a level without xyz".into()));
         };
-        let device = txyz_t.device();
         let n = target.n;
         let c = source_feats.dims()[1];
         let interpolated = match &source.xyz {
             // after GroupAll: the one feature vector, repeated
             None => source_feats.reshape([batch, 1, c]).repeat_dim(1, n).reshape([batch * n, c]),
-            Some((sxyz, _)) => {
-                let (d2, idx) = ops.three_nn(txyz, sxyz, batch).map_err(|e| sampling("three nearest neighbours", e))?;
-                // mmdet3d: w = (1 / (d + 1e-8)) / sum, d the (square-rooted) distance, in f32
-                let mut w = Vec::with_capacity(3 * d2.len());
-                for d in three_nn_sqrt(&d2) {
-                    let r = d.map(|v| 1.0f32 / (v + 1e-8));
-                    let norm = r[0] + r[1] + r[2];
-                    w.extend(r.map(|v| v / norm));
-                }
-                let w = Tensor::<2>::from_data(TensorData::new(w, [batch * n, 3]), &device);
+            Some(sxyz) => {
+                let (w, neighbours) = ops.three_nn(txyz, sxyz, batch, n, source.n)?;
                 let mut acc: Option<Tensor<2>> = None;
-                for k in 0..3 {
-                    let col: Vec<u32> = idx.iter().map(|i| i[k]).collect();
-                    let f = source_feats.clone().select(0, rows(&col, n, source.n, &device));
+                for (k, rows) in neighbours.into_iter().enumerate() {
+                    let f = source_feats.clone().select(0, rows);
                     let term = f * w.clone().narrow(1, k, 1);
                     acc = Some(match acc {
                         None => term,
@@ -423,7 +414,7 @@ impl SaBackbone {
     }
 
     /// All levels, the input first.
-    pub fn forward(&self, cfg: &[SaLevel], input: Level, batch: usize, ops: &dyn SamplingOps) -> Result<Vec<Level>, Error> {
+    pub fn forward(&self, cfg: &[SaLevel], input: Level, batch: usize, ops: Sampler<'_>) -> Result<Vec<Level>, Error> {
         let mut levels = vec![input];
         for (sa, lv) in self.SA_modules.iter().zip(cfg) {
             let next = sa.forward(lv, levels.last().expect("input level"), batch, ops)?;
@@ -551,8 +542,9 @@ pub struct Forward {
     pub tnet_center: Tensor<2>,
     /// `[batch * s, 5]`: object points minus both centres, then their features.
     pub box_input: Tensor<2>,
-    /// The box net's farthest point sampling per level (indices into the previous level).
-    pub box_fps: Vec<Vec<u32>>,
+    /// The box net's farthest point sampling per level (indices into the previous level; `None`
+    /// for a group-all level).
+    pub box_fps: Vec<Option<Tensor<1, Int>>>,
     pub box_features: Tensor<2>,
     /// `[batch, 3 + 4 * clusters + 2 * headings]` raw output of `output_fc`.
     pub outputs: Tensor<2>,
@@ -612,7 +604,7 @@ impl FrustumPointNetNet {
         cfg: &FrustumPointNetConfig,
         input: &Batch,
         draws: &mut dyn PointDraws,
-        ops: &dyn SamplingOps,
+        ops: Sampler<'_>,
         device: &Device,
     ) -> Result<Forward, Error> {
         let (b, n) = (input.batch, input.n);
@@ -629,7 +621,7 @@ impl FrustumPointNetNet {
         let xyz_t = points_t.clone().narrow(1, 0, 3);
 
         // Segmentation: PointNet2SAMSG, then PointNet2Head with the one-hot on the global feature
-        let level0 = Level { n, xyz: Some((xyz, xyz_t.clone())), feats: Some(points_t.clone().narrow(1, 3, nf)), fps: Vec::new() };
+        let level0 = Level { n, xyz: Some(Xyz { t: xyz_t.clone(), host: Some(xyz) }), feats: Some(points_t.clone().narrow(1, 3, nf)), fps: None };
         let levels = self.seg_backbone.forward(&cfg.seg_sa, level0, b, ops)?;
         let l = levels.len() - 1;
         let top = levels[l].feats.clone().expect("SA levels have features");
@@ -646,7 +638,9 @@ impl FrustumPointNetNet {
         let x = head.pre_seg_conv.forward(feature);
         let seg_logits = conv1(&head.conv_seg, head.dropout.forward(x));
 
-        // Mask, its centroid, and the box net's points
+        // Mask, its centroid, and the box net's points: the object draw is the host's (the
+        // release's np.random.choice), so the logits come back (the forward's one read before
+        // its outputs)
         let logits = host_f32(seg_logits.clone())?;
         let mask: Vec<bool> = logits.chunks_exact(2).map(|c| c[1] > c[0]).collect();
         let counts: Vec<usize> = mask.chunks_exact(n).map(|m| m.iter().filter(|&&v| v).count()).collect();
@@ -672,8 +666,12 @@ impl FrustumPointNetNet {
         // Box estimation: PointNet2SASSG on the points around the T-Net's centre
         let box_xyz_t = coords - centre_rows(tnet_center.clone());
         let box_input = Tensor::cat(vec![box_xyz_t.clone(), seg_points.narrow(1, 3, nf)], 1);
-        let box_xyz: Vec<[f32; 3]> = host_f32(box_xyz_t.clone())?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-        let level0 = Level { n: s, xyz: Some((box_xyz, box_xyz_t)), feats: Some(box_input.clone().narrow(1, 3, nf)), fps: Vec::new() };
+        // host point ops need the coordinates on the host; the device's stay where they are
+        let box_xyz = match ops {
+            Sampler::Host(_) => Some(host_f32(box_xyz_t.clone())?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()),
+            Sampler::Device => None,
+        };
+        let level0 = Level { n: s, xyz: Some(Xyz { t: box_xyz_t, host: box_xyz }), feats: Some(box_input.clone().narrow(1, 3, nf)), fps: None };
         let box_levels = self.box_estimation_backbone.forward(&cfg.box_sa, level0, b, ops)?;
         let box_features = box_levels.last().and_then(|l| l.feats.clone()).expect("SA levels have features");
         let mut x = Tensor::cat(vec![box_features.clone(), one_hot], 1);
