@@ -4,8 +4,8 @@
 //
 // One invocation per unknown point (grid stride beyond the dispatch). Output per point: 3
 // distances (as bits), then 3 indices. Slots never filled (fewer than 3 known points) keep the
-// start value 3e38, larger than any distance of accepted inputs (|coordinate| <= 1e18); the
-// host turns it into +inf (mmcv's 1e40 in f32) with index 0. Distances follow the CPU twin's f32
+// start value 3e38, larger than any distance of accepted inputs (|coordinate| <= 1e18); each
+// launcher turns it into +inf (mmcv's 1e40 in f32) with index 0. Distances follow the CPU twin's f32
 // arithmetic (fusion::sampling); products pass through `opaque` so that no FMA is fused.
 
 //

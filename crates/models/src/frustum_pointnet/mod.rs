@@ -14,8 +14,9 @@
 //! Host: the two random point draws (seeded, [`network::SeededDraws`]; replayable for parity
 //! tests), the point ops with [`PointOps::Host`] (through [`point_ops::sampling::SamplingOps`]),
 //! and the decoding of the box net's output, in f32 as the release. With [`PointOps::Device`]
-//! (wgpu) the point ops run on the device and a forward reads back twice: the segmentation
-//! logits (the object draw needs the mask) and the outputs.
+//! (wgpu) the point ops run on the device and a batch's boxes read device memory twice: the
+//! segmentation logits in [`FrustumPointNet::forward`] (the object draw needs the mask) and the
+//! outputs in [`predictions`].
 
 pub mod config;
 pub mod network;
