@@ -63,6 +63,8 @@ pub fn run(args: Args) -> Result<()> {
     if args.batch == 0 || args.epochs == 0 {
         bail!("--batch and --epochs must be at least 1");
     }
+    // every step allocates and frees maps of hundreds of MB: keep them (train::memory)
+    train::memory::keep_freed_memory();
     let config = RunConfig {
         net: args.net.clone(),
         batch: args.batch,

@@ -16,6 +16,7 @@ pub mod augment;
 pub mod checkpoint;
 pub mod dataset;
 pub mod loss;
+pub mod memory;
 pub mod run;
 pub mod schedule;
 

@@ -150,8 +150,9 @@ impl PointDraws for Recording<'_> {
     }
 }
 
-/// One training batch from `samples` (augmented when `aug` is given).
-fn training_batch(
+/// One training batch from `samples` (augmented when `aug` is given): the network's batch after
+/// the first draw, and its targets.
+pub fn training_batch(
     cfg: &FrustumPointNetConfig,
     samples: &[&Sample],
     aug: Option<(&AugmentConfig, u64, usize)>,

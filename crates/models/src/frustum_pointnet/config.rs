@@ -144,6 +144,46 @@ impl FrustumPointNetConfig {
 
     /// Width of the box net's output: centre residual (3), size residuals (3 per cluster), size
     /// logits, heading residuals, heading logits.
+    /// The multiply-add FLOPs (2 per product) of one frustum's forward: every 1x1 conv and
+    /// linear, with `n` points per frustum and `s` points drawn for the box net. BatchNorm, ReLU
+    /// and the max-pools are left out (a few FLOPs per value against tens to hundreds per
+    /// product row). A training step is about three times this per frustum: each product's
+    /// backward is two products of its size (the input's gradient and the weight's).
+    pub fn forward_flops(&self, n: usize, s: usize) -> f64 {
+        let mlp = |rows: usize, cin: usize, widths: &[usize]| -> f64 {
+            let mut c = cin;
+            widths.iter().map(|&w| { let f = 2.0 * rows as f64 * (c * w) as f64; c = w; f }).sum()
+        };
+        // a PointNet++ backbone on `n` points with `feats` features: FLOPs and points per level
+        let backbone = |levels: &[SaLevel], n: usize, feats: usize| -> (f64, Vec<(usize, usize)>) {
+            let (mut flops, mut pts, mut c) = (0.0, n, feats);
+            let mut sizes = vec![(pts, c)];
+            for lv in levels {
+                match lv.npoint {
+                    Some(np) => flops += lv.scales.iter().map(|sc| mlp(np * sc.nsample, c + 3, &sc.mlp)).sum::<f64>(),
+                    None => flops += lv.scales.iter().map(|sc| mlp(pts, c + 3, &sc.mlp)).sum::<f64>(),
+                }
+                pts = lv.npoint.unwrap_or(1);
+                c = lv.out_channels();
+                sizes.push((pts, c));
+            }
+            (flops, sizes)
+        };
+        let (seg, sizes) = backbone(&self.seg_sa, n, self.in_features);
+        let l = self.seg_sa.len();
+        let fp: f64 = self.seg_fp.iter().zip(self.fp_in_channels()).enumerate().map(|(i, (w, cin))| mlp(sizes[l - 1 - i].0, cin, w)).sum();
+        let fp_out = self.seg_fp.last().and_then(|w| w.last()).copied().unwrap_or(0);
+        let head = mlp(n, fp_out, &[self.seg_channels, 2]);
+        let [c1, c2, c3] = self.tnet_convs;
+        let [f1, f2] = self.tnet_fcs;
+        let tnet = mlp(s, 3, &[c1, c2, c3]) + mlp(1, c3 + self.num_classes, &[f1, f2, 3]);
+        let (boxes, _) = backbone(&self.box_sa, s, self.in_features);
+        let box_out = self.box_sa.last().map(SaLevel::out_channels).unwrap_or(0);
+        let mut fcs = self.box_fc.clone();
+        fcs.push(self.output_channels());
+        seg + fp + head + tnet + boxes + mlp(1, box_out + self.num_classes, &fcs)
+    }
+
     pub fn output_channels(&self) -> usize {
         3 + 4 * self.anchors.len() + 2 * self.headings.len()
     }
@@ -248,5 +288,31 @@ mod tests {
         let mut c = FrustumPointNetConfig::release();
         c.seg_fp.pop();
         assert!(c.validate().is_err());
+    }
+}
+
+#[cfg(test)]
+mod flops_tests {
+    use super::FrustumPointNetConfig;
+
+    /// The release's products written out layer by layer (rows x in -> out, 2 FLOPs a product):
+    /// the count the training benchmark's "time / arithmetic" rests on.
+    #[test]
+    fn the_release_forward_flops_are_its_layers_products() {
+        let mlp = |rows: usize, cin: usize, widths: &[usize]| -> usize {
+            let mut c = cin;
+            widths.iter().map(|&w| std::mem::replace(&mut c, w) * w * rows * 2).sum()
+        };
+        let (n, s) = (128, 117);
+        let seg = mlp(128 * 32, 5, &[32, 32, 64]) + mlp(128 * 64, 5, &[64, 64, 128]) + mlp(128 * 128, 5, &[64, 96, 128])
+            + mlp(32 * 64, 323, &[64, 64, 128]) + mlp(32 * 64, 323, &[128, 128, 256]) + mlp(32 * 128, 323, &[128, 128, 256])
+            + mlp(32, 643, &[128, 256, 1024]);
+        let fp = mlp(32, 1024 + 3 + 640, &[128, 128]) + mlp(128, 128 + 320, &[128, 128]) + mlp(n, 128, &[128, 128]);
+        let head = mlp(n, 128, &[128, 2]);
+        let tnet = mlp(s, 3, &[64, 128, 256]) + mlp(1, 256 + 3, &[256, 128, 3]);
+        let boxes = mlp(32 * 32, 5, &[64, 64, 128]) + mlp(16 * 16, 131, &[128, 128, 256]) + mlp(16, 259, &[256, 256, 512]);
+        let fcs = mlp(1, 512 + 3, &[512, 256, 39]);
+        let want = (seg + fp + head + tnet + boxes + fcs) as f64;
+        assert_eq!(FrustumPointNetConfig::release().forward_flops(n, s), want);
     }
 }
