@@ -20,6 +20,7 @@ pub mod fold;
 pub mod frustum_pointnet;
 pub mod layers;
 pub mod point_kernels;
+pub mod pointwise;
 pub mod pointpillars;
 mod simd;
 pub mod weights;

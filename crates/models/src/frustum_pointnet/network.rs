@@ -36,8 +36,15 @@ pub struct ConvBn1d {
     pub bn: BatchNorm,
 }
 
-/// `x W^T + b` on `[rows, in]`.
+/// `x W^T + b` on `[rows, in]`: one operation on the CPU backend ([`crate::pointwise`]), the
+/// composition elsewhere.
 fn pointwise(x: Tensor<2>, w: Tensor<2>, b: Option<Tensor<1>>) -> Tensor<2> {
+    let device = x.device();
+    if crate::batch_norm_relu::supported(&device) {
+        // a bias of zeros where there is none: a constant, so it gets no gradient
+        let b = b.unwrap_or_else(|| Tensor::zeros([w.dims()[0]], &device));
+        return crate::pointwise::pointwise_linear(x, w, b);
+    }
     let y = x.matmul(w.transpose());
     match b {
         Some(b) => y + b.unsqueeze_dim::<2>(0),
