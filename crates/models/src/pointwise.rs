@@ -6,8 +6,8 @@
 //! and flex allocates every product's output by zero-filling a buffer and then copying it into
 //! an aligned one (two extra passes over maps of up to 256 MB, on one thread). Here the forward
 //! writes the bias rows and accumulates the product onto them in place; the backward is the two
-//! products of the gradient (`dx = g W`, `dW = g^T x`, each only where its parent needs it) and
-//! the bias gradient's column sums (f64). Products go through [`crate::cpu_engine::matmul`]
+//! products of the gradient (`dx = g W`, `dW = g^T x`, each only where its parent needs it, into
+//! zero-filled buffers) and the bias gradient's column sums (f64). Products go through [`crate::cpu_engine::matmul`]
 //! (the `gemm` crate, all threads).
 //!
 //! The op is a Burn backend extension on flex and on autodiff-over-flex, like

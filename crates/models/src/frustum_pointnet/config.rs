@@ -142,8 +142,6 @@ impl FrustumPointNetConfig {
         c
     }
 
-    /// Width of the box net's output: centre residual (3), size residuals (3 per cluster), size
-    /// logits, heading residuals, heading logits.
     /// The multiply-add FLOPs (2 per product) of one frustum's forward: every 1x1 conv and
     /// linear, with `n` points per frustum and `s` points drawn for the box net. BatchNorm, ReLU
     /// and the max-pools are left out (a few FLOPs per value against tens to hundreds per
@@ -184,6 +182,8 @@ impl FrustumPointNetConfig {
         seg + fp + head + tnet + boxes + mlp(1, box_out + self.num_classes, &fcs)
     }
 
+    /// Width of the box net's output: centre residual (3), size residuals (3 per cluster), size
+    /// logits, heading residuals, heading logits.
     pub fn output_channels(&self) -> usize {
         3 + 4 * self.anchors.len() + 2 * self.headings.len()
     }
