@@ -17,7 +17,7 @@ use wgpu::util::DeviceExt;
 
 mod adapter;
 mod readback;
-mod sampling;
+pub mod sampling;
 pub use adapter::{choose_adapter, AdapterChoice, AdapterPolicy, AdapterSummary};
 pub use readback::{count_device_read, device_reads};
 pub use sampling::{GpuSamplingOps, SamplingGpuError};

@@ -8,11 +8,14 @@ use point_ops::sampling::{check_ball_query, check_fps, check_three_nn, fps_block
 use std::sync::{Arc, Mutex};
 use wgpu::util::DeviceExt;
 
-const FPS_WGSL: &str = include_str!("../../../shaders/furthest_point_sample.wgsl");
-const BALL_QUERY_WGSL: &str = include_str!("../../../shaders/ball_query.wgsl");
-const THREE_NN_WGSL: &str = include_str!("../../../shaders/three_nn.wgsl");
-/// three_nn.wgsl's start value for neighbours never found; the host turns it into +inf.
-const THREE_NN_NONE: f32 = 3e38;
+/// The kernels' sources (also launched on Burn's tensors by `models::point_kernels`).
+pub const FPS_WGSL: &str = include_str!("../../../shaders/furthest_point_sample.wgsl");
+pub const BALL_QUERY_WGSL: &str = include_str!("../../../shaders/ball_query.wgsl");
+pub const THREE_NN_WGSL: &str = include_str!("../../../shaders/three_nn.wgsl");
+/// three_nn.wgsl's start value for neighbours never found; each launcher turns it into +inf.
+pub const THREE_NN_NONE: f32 = 3e38;
+/// The workgroup size every kernel declares (`@workgroup_size(256)`).
+pub const WORKGROUP_SIZE: u32 = super::WORKGROUP;
 
 struct Buffers {
     a: Reusable,

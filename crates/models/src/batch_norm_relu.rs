@@ -19,8 +19,9 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::autodiff::Autodiff;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{AutodiffBackend, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::backend::{AutodiffBackend, Backend, Dispatch, Flex, backend_extension};
+use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
+use burn::tensor::{Device, Tensor};
 use crate::simd::kernel;
 use rayon::prelude::*;
 
@@ -54,29 +55,6 @@ pub trait BatchNormReluBackward: Backend {
         epsilon: f32,
         output_grad: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
-}
-
-/// The values of a flex tensor, borrowed when it is contiguous.
-fn values(t: &FloatTensor<Flex>) -> std::borrow::Cow<'_, [f32]> {
-    match t.as_slice::<f32>() {
-        Some(s) => std::borrow::Cow::Borrowed(s),
-        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("batch_norm_relu: f32 tensors").to_vec()),
-    }
-}
-
-fn rows_and_channels(t: &FloatTensor<Flex>) -> (usize, usize) {
-    let shape = t.shape();
-    assert_eq!(shape.num_dims(), 2, "batch_norm_relu takes [rows, channels]");
-    (shape[0], shape[1])
-}
-
-fn flex_tensor(values: Vec<f32>, shape: [usize; 2]) -> FloatTensor<Flex> {
-    FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
-}
-
-fn flex_vector(values: Vec<f32>) -> FloatTensor<Flex> {
-    let n = values.len();
-    FloatTensor::<Flex>::from_data(TensorData::new(values, [n]))
 }
 
 kernel! {
@@ -226,7 +204,7 @@ impl BatchNormReluBackend for Flex {
         beta: FloatTensor<Self>,
         epsilon: f32,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let (m, c) = rows_and_channels(&x);
+        let (m, c) = dims2(&x, "batch_norm_relu's input");
         let (y, mean, var) = forward_host(&values(&x), c, &values(&gamma), &values(&beta), epsilon);
         (flex_tensor(y, [m, c]), flex_vector(mean), flex_vector(var))
     }
@@ -242,7 +220,7 @@ impl BatchNormReluBackward for Flex {
         epsilon: f32,
         output_grad: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let (m, c) = rows_and_channels(&x);
+        let (m, c) = dims2(&x, "batch_norm_relu's input");
         let (dx, dg, db) = backward_host(
             &values(&x),
             &values(&output),
@@ -322,16 +300,12 @@ pub fn batch_norm_relu_train(x: Tensor<2>, gamma: Tensor<1>, beta: Tensor<1>, ep
 #[cfg(test)]
 mod tests {
     use crate::frustum_pointnet::network::{batch_norm_relu_chunks, batch_norm_relu_rows, batch_norm_rows};
+    use crate::flex_host::max_rel;
     use burn::module::Module;
     use burn::nn::{BatchNorm, BatchNormConfig};
     use burn::tensor::activation::relu;
     use burn::tensor::{Device, Tensor, TensorData};
 
-    fn max_rel(a: Tensor<2>, b: Tensor<2>) -> f32 {
-        let scale: f32 = b.clone().abs().max().into_scalar();
-        let diff: f32 = (a - b).abs().max().into_scalar();
-        diff / scale.max(1e-30)
-    }
 
     /// Random inputs of `rows` x `c` (mean `mean`), an output gradient and BatchNorm parameters;
     /// `run` gives, for one way of computing train-mode BatchNorm + ReLU (through autodiff on

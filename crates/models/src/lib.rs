@@ -16,6 +16,7 @@ pub mod cpu_engine;
 pub mod device;
 pub mod engine;
 pub mod faster_rcnn;
+mod flex_host;
 pub mod fold;
 pub mod frustum_pointnet;
 pub mod layers;

@@ -33,13 +33,7 @@ use burn_cubecl::CubeBackend;
 use burn_fusion::custom::{CustomOpIr, HandleContainer, OperationFn, OperationIr, StreamId, TensorIr};
 use burn_fusion::FusionTensor;
 
-const FPS_WGSL: &str = include_str!("../../../shaders/furthest_point_sample.wgsl");
-const BALL_QUERY_WGSL: &str = include_str!("../../../shaders/ball_query.wgsl");
-const THREE_NN_WGSL: &str = include_str!("../../../shaders/three_nn.wgsl");
-/// three_nn.wgsl's value for a neighbour never found (fewer than 3 known points).
-pub const THREE_NN_NONE: f32 = 3e38;
-/// The kernels' workgroup size (`@workgroup_size(256)` in each shader).
-const WORKGROUP: u32 = 256;
+use gpu::sampling::{BALL_QUERY_WGSL, FPS_WGSL, THREE_NN_NONE, THREE_NN_WGSL, WORKGROUP_SIZE as WORKGROUP};
 /// The most workgroups one dispatch dimension may have (WebGPU's guaranteed limit); the
 /// kernels stride over the rest.
 const MAX_WORKGROUPS: u32 = 65535;

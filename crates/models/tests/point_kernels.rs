@@ -10,21 +10,16 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use models::point_kernels;
 use point_ops::sampling::{CpuSamplingOps, SamplingOps};
 
-/// `batch` clouds of `n` points in a cube of side `side`, every third point a repeat of an
-/// earlier one (seeded).
-fn clouds(batch: usize, n: usize, side: f32, seed: u32) -> Vec<[f32; 3]> {
-    let mut k = seed;
-    let mut u = || {
-        k = k.wrapping_mul(1664525).wrapping_add(1013904223);
-        (k >> 8) as f32 / (1u32 << 24) as f32
-    };
-    let mut out = Vec::with_capacity(batch * n);
-    for _ in 0..batch {
-        let start = out.len();
-        for i in 0..n {
-            let p = if i % 3 == 2 { out[start + (u() * i as f32) as usize] } else { [u() * side, u() * side, u() * side - side / 2.0] };
-            out.push(p);
-        }
+/// `batch` clouds of `n` points in a cube of side `side` around the origin, every third point a
+/// repeat of an earlier one of its cloud (seeded).
+fn clouds(batch: usize, n: usize, side: f32, seed: u64) -> Vec<[f32; 3]> {
+    let v = testdata::uniform(4 * batch * n, seed);
+    let mut out: Vec<[f32; 3]> = Vec::with_capacity(batch * n);
+    for (k, c) in v.chunks_exact(4).enumerate() {
+        let (start, i) = (k - k % n, k % n);
+        // c[3] in [-1, 1) picks which earlier point of the cloud repeats
+        let p = if i % 3 == 2 { out[start + ((c[3] + 1.0) / 2.0 * i as f32) as usize] } else { [c[0], c[1], c[2]].map(|x| x * side / 2.0) };
+        out.push(p);
     }
     out
 }

@@ -115,43 +115,11 @@ fn tiles(h: usize, w: usize) -> usize {
     h.div_ceil(M) * w.div_ceil(M)
 }
 
-/// See [`forward`].
+/// See [`forward`]: [`tiles_by_tasks`] over every tile.
 fn forward_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue) {
-    let (cin, cout, h, w) = (x.c, out.c, x.h, x.w);
-    let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
-    let row = out.wp() * cout;
-    // tasks of whole tile rows (M output rows each), about a block of tiles each (every task
-    // reads all of U, 4x the direct conv's weights), and at least 2 per thread
-    let rows_per_task = (TILES / tw).clamp(1, th.div_ceil(2 * rayon::current_num_threads()).max(1));
-    let zero = vec![0.0f32; cin];
-    out.data[row..row * (h + 1)].par_chunks_mut(M * rows_per_task * row).enumerate().for_each(|(t, dst)| {
-        let ty0 = t * rows_per_task;
-        let tiles = (dst.len() / row).div_ceil(M) * tw;
-        let (mut v, mut m) = TASK_BLOCKS.take();
-        v.resize(P * TILES.min(tiles) * cin, 0.0);
-        m.resize(P * TILES.min(tiles) * cout, 0.0);
-        let mut y = vec![0.0f32; M * M * cout];
-        for first in (0..tiles).step_by(TILES) {
-            let n = TILES.min(tiles - first);
-            // input transform: V[k][tile][ci]
-            for i in 0..n {
-                let (ty, tx) = (ty0 + (first + i) / tw, (first + i) % tw);
-                transform_patch(x, (ty, tx), &zero, &mut v[i * cin..], n * cin);
-            }
-            // the P products M[k] = V[k] U[k]
-            for k in 0..P {
-                let (l, r, d) = (View::rows(k * n * cin, cin), View::rows(k * cin * cout, cout), View::rows(k * n * cout, cout));
-                matmul((n, cout, cin), &mut m, d, false, &v, l, u, r, Parallelism::None);
-            }
-            // output transform Y = At M A, then the epilogue, pixel by pixel
-            for i in 0..n {
-                let (ty, tx) = (ty0 + (first + i) / tw, (first + i) % tw);
-                output_tile(&m[i * cout..], n * cout, &mut y);
-                finish_tile(&y, (ty, tx), ty0, dst, (h, w), b, epi);
-            }
-        }
-        TASK_BLOCKS.set((v, m));
-    });
+    let tw = x.w.div_ceil(M);
+    let all: Vec<Vec<usize>> = (0..x.h.div_ceil(M)).map(|_| (0..tw).collect()).collect();
+    tiles_by_tasks(u, b, x, out, epi, &all)
 }
 
 /// [`forward`] on the tiles in `active` only (per tile row, its active tile columns); the other
@@ -197,11 +165,14 @@ fn tiles_whole(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue
     WHOLE_MAP.lock().unwrap_or_else(|e| e.into_inner()).push((v, m));
 }
 
-/// See [`forward_tiles`]: tasks of whole tile rows, as [`forward_by_tasks`], on their active tiles.
+/// See [`forward_tiles`]: tasks of whole tile rows, each doing its active tiles' three steps in
+/// blocks of [`TILES`] while they are in cache.
 fn tiles_by_tasks(u: &[f32], b: &[f32], x: &Padded, out: &mut Padded, epi: Epilogue, active: &[Vec<usize>]) {
     let (cin, cout, h, w) = (x.c, out.c, x.h, x.w);
     let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
     let row = out.wp() * cout;
+    // tasks of whole tile rows (M output rows each), about a block of tiles each (every task
+    // reads all of U, 4x the direct conv's weights), and at least 2 per thread
     let rows_per_task = (TILES / tw).clamp(1, th.div_ceil(2 * rayon::current_num_threads()).max(1));
     let zero = vec![0.0f32; cin];
     out.data[row..row * (h + 1)].par_chunks_mut(M * rows_per_task * row).enumerate().for_each(|(t, dst)| {

@@ -20,7 +20,7 @@ use burn::nn::conv::{Conv1d, Conv1dConfig, Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use super::sampler::{Sampler, Xyz};
+use super::sampler::{host_rows, Sampler, Xyz};
 
 /// mmcv's `ConvModule` with a 1x1 `Conv2d` (the SA and FP MLPs): conv, BN, ReLU.
 #[derive(Module, Debug)]
@@ -292,12 +292,6 @@ impl Level {
 /// Largest grouped map built at once at inference (see [`PointSa::forward`]).
 pub const GROUP_BYTES: usize = 64 << 20;
 
-/// Row indices into a batch-major `[batch * n, C]` map: entry i of `idx` belongs to batch
-/// element `i / per` and picks its point `idx[i]`.
-fn rows(idx: &[u32], per: usize, n: usize, device: &Device) -> Tensor<1, Int> {
-    let v: Vec<i64> = idx.iter().enumerate().map(|(i, &k)| ((i / per) * n + k as usize) as i64).collect();
-    Tensor::from_data(TensorData::new(v, [idx.len()]), device)
-}
 
 impl PointSa {
     /// One set-abstraction level on `input` (`batch` elements).
@@ -665,7 +659,7 @@ impl FrustumPointNetNet {
             }
             object_points.extend(chosen);
         }
-        let seg_points = points_t.select(0, rows(&object_points, s, n, device));
+        let seg_points = points_t.select(0, host_rows(&object_points, s, n, device));
         let centre_rows = |c: Tensor<2>| c.reshape([b, 1, 3]).repeat_dim(1, s).reshape([b * s, 3]);
         let coords = seg_points.clone().narrow(1, 0, 3) - centre_rows(seg_center.clone());
         let tnet_center = self.tnet.forward(coords.clone(), b, s, one_hot.clone());

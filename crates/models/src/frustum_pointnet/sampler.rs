@@ -113,7 +113,7 @@ fn global_rows(local: Tensor<1, Int>, batch: usize, per: usize, n: usize) -> Ten
 }
 
 /// [`global_rows`] of host indices, uploaded.
-fn host_rows(idx: &[u32], per: usize, n: usize, device: &Device) -> Tensor<1, Int> {
+pub(crate) fn host_rows(idx: &[u32], per: usize, n: usize, device: &Device) -> Tensor<1, Int> {
     let v: Vec<i64> = idx.iter().enumerate().map(|(i, &k)| ((i / per) * n + k as usize) as i64).collect();
     Tensor::from_data(TensorData::new(v, [idx.len()]), device)
 }
