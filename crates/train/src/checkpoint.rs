@@ -101,13 +101,15 @@ pub fn to_bytes(net: &FrustumPointNetNet, optim: Option<&AdamW>, state: &serde_j
 /// `bytes` (a safetensors file named `what`) without the optimiser state of a training
 /// checkpoint: the weights alone, as inference loads them. Unchanged when there is none.
 pub fn strip_optimizer(bytes: Vec<u8>, what: &str) -> Result<Vec<u8>, Error> {
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::Train(format!("{what}: not a safetensors file: {e}")))?;
+    // a weights file's problem, whichever command reads it (fuse's --localizer too)
+    let weights = |m: String| Error::Model(models::Error::Weights(m));
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| weights(format!("{what}: not a safetensors file: {e}")))?;
     let is_optim = |n: &str| n.starts_with(OPT_AVG) || n.starts_with(OPT_SQ);
     if !st.names().iter().any(|n| is_optim(n)) {
         return Ok(bytes);
     }
     let keep: Vec<(String, TensorView)> = st.tensors().into_iter().filter(|(n, _)| !is_optim(n)).collect();
-    safetensors::serialize(keep, None).map_err(|e| Error::Train(format!("{what}: {e}")))
+    safetensors::serialize(keep, None).map_err(|e| weights(format!("{what}: {e}")))
 }
 
 /// What a checkpoint gave back.
