@@ -178,6 +178,40 @@ pub(crate) fn matmul(
     }
 }
 
+/// Rows per block of [`transposed_product`].
+const PRODUCT_BLOCK_ROWS: usize = 32768;
+
+/// `a^T b` (`[p, q]`) of `a` `[rows, p]` and `b` `[rows, q]`, both row-major: a weight gradient
+/// (`g^T x`). `gemm` spreads its threads over the output, which is small here (at most a few
+/// hundred thousand values) while the sum runs over up to 0.5M rows, and measured 40-90 GFLOP/s
+/// so on two cores against 70-135 for one product per thread. So the rows are cut into blocks,
+/// each block's product on one thread, and the blocks' products summed in block order (the same
+/// result on any number of threads).
+pub(crate) fn transposed_product(a: &[f32], b: &[f32], rows: usize, p: usize, q: usize) -> Vec<f32> {
+    let product = |a: &[f32], b: &[f32], n: usize, par: Parallelism| {
+        let mut out = vec![0f32; p * q];
+        // a^T (p x rows): element (i, r) at r * p + i
+        matmul((p, q, n), &mut out, View::rows(0, q), false, a, View { off: 0, rs: 1, cs: p }, b, View::rows(0, q), par);
+        out
+    };
+    if rows <= PRODUCT_BLOCK_ROWS || p == 0 || q == 0 {
+        return product(a, b, rows, Parallelism::Rayon(0));
+    }
+    let blocks: Vec<Vec<f32>> = (0..rows.div_ceil(PRODUCT_BLOCK_ROWS))
+        .into_par_iter()
+        .map(|k| {
+            let (r0, r1) = (k * PRODUCT_BLOCK_ROWS, ((k + 1) * PRODUCT_BLOCK_ROWS).min(rows));
+            product(&a[r0 * p..r1 * p], &b[r0 * q..r1 * q], r1 - r0, Parallelism::None)
+        })
+        .collect();
+    let mut blocks = blocks.into_iter();
+    let mut sum = blocks.next().expect("at least two blocks");
+    for blk in blocks {
+        sum.iter_mut().zip(&blk).for_each(|(s, v)| *s += v);
+    }
+    sum
+}
+
 /// Output pixels per parallel task of a stride-1 conv (stride 2: twice as many).
 const TASK_ROWS: usize = 1024;
 

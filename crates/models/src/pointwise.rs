@@ -15,7 +15,7 @@
 //! [`crate::batch_norm_relu`]; other devices keep the composition in
 //! [`crate::frustum_pointnet::network`].
 
-use crate::cpu_engine::{matmul, View};
+use crate::cpu_engine::{matmul, transposed_product, View};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
@@ -72,12 +72,7 @@ pub fn backward_host(x: &[f32], w: &[f32], g: &[f32], (rows, cin, cout): (usize,
         matmul((rows, cin, cout), &mut dx, View::rows(0, cin), false, g, View::rows(0, cout), w, View::rows(0, cin), Parallelism::Rayon(0));
         dx
     });
-    let dw = wanted.w.then(|| {
-        let mut dw = vec![0f32; cout * cin];
-        // g^T (out x rows): element (o, r) at r * out + o
-        matmul((cout, cin, rows), &mut dw, View::rows(0, cin), false, g, View { off: 0, rs: 1, cs: cout }, x, View::rows(0, cin), Parallelism::Rayon(0));
-        dw
-    });
+    let dw = wanted.w.then(|| transposed_product(g, x, rows, cout, cin));
     let db = wanted.b.then(|| column_sums(g, cout));
     (dx, dw, db)
 }
