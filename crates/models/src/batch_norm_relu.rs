@@ -10,7 +10,15 @@
 //! default body (strided copies and a pass per primitive op), which measured slower than the
 //! composition (`cargo bench --workspace --bench batch_norm`).
 //!
-//! The op is a Burn backend extension on flex and on autodiff-over-flex; other devices keep the
+//! A set-abstraction level ends in BatchNorm + ReLU and the max over each group of samples; the
+//! second op ([`batch_norm_relu_max_train`]) does the three at once and never writes the
+//! rectified map (the last and widest of each MLP: 0.5M rows x 128 channels at the release's
+//! batch 32): forward, the statistics and then a pass keeping each group's maximum and the input
+//! there; backward, the sums over the pooled values only, then one pass writing the input
+//! gradient, which places each group's gradient on its first maximal row (PyTorch's max) by
+//! recomputing the output there.
+//!
+//! The ops are Burn backend extensions on flex and on autodiff-over-flex; other devices keep the
 //! composition in [`crate::frustum_pointnet::network::batch_norm_rows`].
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -39,6 +47,18 @@ pub trait BatchNormReluBackend: Backend {
         beta: FloatTensor<Self>,
         epsilon: f32,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
+    /// [`BatchNormReluBackend::batch_norm_relu_train`] followed by the max over each group of
+    /// `group` consecutive rows (PointNet++'s pooling of a grouped map), without the full
+    /// output: the pooled `[rows / group, channels]`, the input at each pooled maximum (its
+    /// first row), the mean and the variance.
+    fn batch_norm_relu_max_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        group: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
 
 /// The backward of [`BatchNormReluBackend::batch_norm_relu_train`], on the inner backend that the
@@ -55,6 +75,24 @@ pub trait BatchNormReluBackward: Backend {
         epsilon: f32,
         output_grad: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
+    /// The gradients for `x`, `gamma` and `beta` of
+    /// [`BatchNormReluBackend::batch_norm_relu_max_train`], from its input and outputs.
+    fn batch_norm_relu_max_train_backward(pooled: Pooled<Self>, output_grad: FloatTensor<Self>) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
+
+/// What the backward of the pooled op keeps: the input, the parameters, the outputs.
+#[derive(Debug, Clone)]
+pub struct Pooled<B: Backend> {
+    pub x: B::FloatTensorPrimitive,
+    pub gamma: B::FloatTensorPrimitive,
+    pub beta: B::FloatTensorPrimitive,
+    pub pooled: B::FloatTensorPrimitive,
+    pub at_max: B::FloatTensorPrimitive,
+    pub mean: B::FloatTensorPrimitive,
+    pub var: B::FloatTensorPrimitive,
+    pub epsilon: f32,
+    pub group: usize,
 }
 
 kernel! {
@@ -146,22 +184,11 @@ where
 
 /// The forward on host slices: output, mean, biased variance.
 pub fn forward_host(x: &[f32], c: usize, gamma: &[f32], beta: &[f32], epsilon: f32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let m = x.len() / c;
-    if m == 0 {
+    if x.is_empty() {
         return (Vec::new(), vec![f32::NAN; c], vec![f32::NAN; c]);
     }
-    // One pass for the statistics: sums of the deviations from the first row (close to the
-    // mean, so the variance loses nothing to cancellation) and of their squares, in f64.
-    let shift = &x[..c];
-    let (s1, s2) = channel_sums(x.len(), c, |r, a, b| k_shifted_sums(&x[r], shift, a, b));
-    let mut mean = vec![0f32; c];
-    let mut var = vec![0f32; c];
-    for j in 0..c {
-        let d = s1[j] / m as f64;
-        mean[j] = (shift[j] as f64 + d) as f32;
-        var[j] = (s2[j] / m as f64 - d * d).max(0.0) as f32;
-    }
-    let scale: Vec<f32> = (0..c).map(|j| gamma[j] / (var[j] + epsilon).sqrt()).collect();
+    let (mean, var) = statistics(x, c);
+    let scale = scales(gamma, &var, epsilon);
     let mut y = vec![0f32; x.len()];
     let chunk = ROWS_PER_TASK * c;
     y.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).for_each(|(yo, xi)| k_output(xi, yo, &mean, &scale, beta));
@@ -181,20 +208,172 @@ pub fn backward_host(
     epsilon: f32,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let m = x.len() / c;
-    let inv_std: Vec<f32> = var.iter().map(|v| 1.0 / (v + epsilon).sqrt()).collect();
     let (sum_g, sum_gx) = channel_sums(x.len(), c, |r, a, b| k_grad_sums(&x[r.clone()], &y[r.clone()], &g[r], mean, a, b));
-    let beta_grad: Vec<f32> = sum_g.iter().map(|&v| v as f32).collect();
-    let gamma_grad: Vec<f32> = (0..c).map(|j| (sum_gx[j] * inv_std[j] as f64) as f32).collect();
-    // dx = gamma / std * (g' - mean(g') - xhat * mean(g' xhat)), g' the gradient after the ReLU
-    let k_scale: Vec<f32> = (0..c).map(|j| gamma[j] * inv_std[j]).collect();
-    let k_mean: Vec<f32> = (0..c).map(|j| (sum_g[j] / m as f64) as f32).collect();
-    let k_proj: Vec<f32> = (0..c).map(|j| (sum_gx[j] / m as f64) as f32 * inv_std[j] * inv_std[j]).collect();
+    let k = InputGrad::new(&sum_g, &sum_gx, m, gamma, var, epsilon);
     let mut dx = vec![0f32; x.len()];
     let chunk = ROWS_PER_TASK * c;
     dx.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).zip(y.par_chunks(chunk).zip(g.par_chunks(chunk))).for_each(
-        |((out, xs), (ys, gs))| k_input_grad(xs, ys, gs, out, mean, &k_scale, &k_mean, &k_proj),
+        |((out, xs), (ys, gs))| k_input_grad(xs, ys, gs, out, mean, &k.k_scale, &k.k_mean, &k.k_proj),
     );
-    (dx, gamma_grad, beta_grad)
+    (dx, k.gamma_grad, k.beta_grad)
+}
+
+kernel! {
+    /// Per group of `group` rows of `x`: the maximum over its rows of
+    /// `max(0, (x - mean) * scale + beta)` (the same expression as [`k_output`]) into `pooled`,
+    /// and the input of its first maximal row into `at_max`. Selects, not branches, so that
+    /// the channels vectorise.
+    fn k_pool(x: &[f32], group: usize, pooled: &mut [f32], at_max: &mut [f32], mean: &[f32], scale: &[f32], beta: &[f32]) {
+        let c = mean.len();
+        let (scale, beta) = (&scale[..c], &beta[..c]);
+        for ((xg, pr), ar) in x.chunks_exact(group * c).zip(pooled.chunks_exact_mut(c)).zip(at_max.chunks_exact_mut(c)) {
+            let (head, rest) = xg.split_at(c);
+            for j in 0..c {
+                pr[j] = ((head[j] - mean[j]) * scale[j] + beta[j]).max(0.0);
+                ar[j] = head[j];
+            }
+            for xr in rest.chunks_exact(c) {
+                let xr = &xr[..c];
+                for j in 0..c {
+                    let y = ((xr[j] - mean[j]) * scale[j] + beta[j]).max(0.0);
+                    let better = y > pr[j];
+                    pr[j] = if better { y } else { pr[j] };
+                    ar[j] = if better { xr[j] } else { ar[j] };
+                }
+            }
+        }
+    }
+}
+
+kernel! {
+    /// Adds the pooled gradient through the ReLU, `g' = g where pooled > 0`, and
+    /// `g' * (at_max - mean)` to `a` and `b` (f64).
+    fn k_pooled_grad_sums(at_max: &[f32], pooled: &[f32], g: &[f32], mean: &[f32], a: &mut [f64], b: &mut [f64]) {
+        let c = mean.len();
+        for ((xr, pr), gr) in at_max.chunks_exact(c).zip(pooled.chunks_exact(c)).zip(g.chunks_exact(c)) {
+            for j in 0..c {
+                let gi = if pr[j] > 0.0 { gr[j] } else { 0.0 };
+                a[j] += gi as f64;
+                b[j] += (gi * (xr[j] - mean[j])) as f64;
+            }
+        }
+    }
+}
+
+kernel! {
+    /// The input gradient of the pooled op, group by group: `k_scale * (g' - k_mean - (x - mean)
+    /// * k_proj)`, where `g'` is the group's pooled gradient on the first row whose output equals
+    /// the positive pooled value, and zero elsewhere (the max's gradient, as PyTorch's).
+    #[allow(clippy::too_many_arguments)]
+    fn k_pooled_input_grad(
+        x: &[f32],
+        group: usize,
+        pooled: &[f32],
+        g: &[f32],
+        dx: &mut [f32],
+        bn: &[&[f32]; 6],
+        open: &mut [f32],
+    ) {
+        let [mean, scale, beta, k_scale, k_mean, k_proj] = *bn;
+        let c = mean.len();
+        // equal lengths up front, so that the loops below carry no bounds checks
+        let [scale, beta, k_scale, k_mean, k_proj] = [scale, beta, k_scale, k_mean, k_proj].map(|v| &v[..c]);
+        let open = &mut open[..c];
+        let groups = x.chunks_exact(group * c).zip(dx.chunks_exact_mut(group * c)).zip(pooled.chunks_exact(c).zip(g.chunks_exact(c)));
+        for ((xg, dg), (pr, gr)) in groups {
+            // the pooled gradient still to place, per channel (selects, so that channels vectorise)
+            open.iter_mut().zip(pr.iter().zip(gr)).for_each(|(o, (&p, &g))| *o = if p > 0.0 { g } else { 0.0 });
+            let pr = &pr[..c];
+            for (xr, dr) in xg.chunks_exact(c).zip(dg.chunks_exact_mut(c)) {
+                let (xr, dr) = (&xr[..c], &mut dr[..c]);
+                for j in 0..c {
+                    let y = ((xr[j] - mean[j]) * scale[j] + beta[j]).max(0.0);
+                    let hit = y == pr[j];
+                    let gi = if hit { open[j] } else { 0.0 };
+                    open[j] = if hit { 0.0 } else { open[j] };
+                    dr[j] = k_scale[j] * (gi - k_mean[j] - (xr[j] - mean[j]) * k_proj[j]);
+                }
+            }
+        }
+    }
+}
+
+/// The batch's mean and biased variance over the rows of `x` `[rows, c]`, from one pass of
+/// sums of the deviations from the first row (close to the mean, so the variance loses nothing
+/// to cancellation) and of their squares, in f64.
+fn statistics(x: &[f32], c: usize) -> (Vec<f32>, Vec<f32>) {
+    let m = x.len() / c;
+    if m == 0 {
+        return (vec![f32::NAN; c], vec![f32::NAN; c]);
+    }
+    let shift = &x[..c];
+    let (s1, s2) = channel_sums(x.len(), c, |r, a, b| k_shifted_sums(&x[r], shift, a, b));
+    let mut mean = vec![0f32; c];
+    let mut var = vec![0f32; c];
+    for j in 0..c {
+        let d = s1[j] / m as f64;
+        mean[j] = (shift[j] as f64 + d) as f32;
+        var[j] = (s2[j] / m as f64 - d * d).max(0.0) as f32;
+    }
+    (mean, var)
+}
+
+/// `gamma / sqrt(var + eps)` per channel.
+fn scales(gamma: &[f32], var: &[f32], epsilon: f32) -> Vec<f32> {
+    gamma.iter().zip(var).map(|(g, v)| g / (v + epsilon).sqrt()).collect()
+}
+
+/// The backward's per-channel factors from the sums of `g'` and `g' (x - mean)`:
+/// `dx = k_scale * (g' - k_mean - (x - mean) * k_proj)`; with the gamma and beta gradients.
+struct InputGrad {
+    k_scale: Vec<f32>,
+    k_mean: Vec<f32>,
+    k_proj: Vec<f32>,
+    gamma_grad: Vec<f32>,
+    beta_grad: Vec<f32>,
+}
+
+impl InputGrad {
+    fn new(sum_g: &[f64], sum_gx: &[f64], m: usize, gamma: &[f32], var: &[f32], epsilon: f32) -> Self {
+        let c = gamma.len();
+        let inv_std: Vec<f32> = var.iter().map(|v| 1.0 / (v + epsilon).sqrt()).collect();
+        InputGrad {
+            // dx = gamma / std * (g' - mean(g') - xhat * mean(g' xhat)), g' the gradient after the ReLU
+            k_scale: (0..c).map(|j| gamma[j] * inv_std[j]).collect(),
+            k_mean: (0..c).map(|j| (sum_g[j] / m as f64) as f32).collect(),
+            k_proj: (0..c).map(|j| (sum_gx[j] / m as f64) as f32 * inv_std[j] * inv_std[j]).collect(),
+            gamma_grad: (0..c).map(|j| (sum_gx[j] * inv_std[j] as f64) as f32).collect(),
+            beta_grad: sum_g.iter().map(|&v| v as f32).collect(),
+        }
+    }
+}
+
+/// The pooled forward on host slices: pooled output, input at the maxima, mean, biased variance.
+pub fn max_forward_host(x: &[f32], c: usize, group: usize, gamma: &[f32], beta: &[f32], epsilon: f32) -> [Vec<f32>; 4] {
+    let (mean, var) = statistics(x, c);
+    let scale = scales(gamma, &var, epsilon);
+    let groups = x.len() / (c * group);
+    let (mut pooled, mut at_max) = (vec![0f32; groups * c], vec![0f32; groups * c]);
+    let per_task = ROWS_PER_TASK.div_ceil(group).max(1);
+    pooled.par_chunks_mut(per_task * c).zip(at_max.par_chunks_mut(per_task * c)).zip(x.par_chunks(per_task * group * c)).for_each(
+        |((p, a), xs)| k_pool(xs, group, p, a, &mean, &scale, beta),
+    );
+    [pooled, at_max, mean, var]
+}
+
+/// The pooled backward on host slices: the gradients of `x`, `gamma` and `beta`.
+pub fn max_backward_host(x: &[f32], c: usize, group: usize, [gamma, beta, pooled, at_max, mean, var]: [&[f32]; 6], epsilon: f32, g: &[f32]) -> [Vec<f32>; 3] {
+    let m = x.len() / c;
+    let (sum_g, sum_gx) = channel_sums(pooled.len(), c, |r, a, b| k_pooled_grad_sums(&at_max[r.clone()], &pooled[r.clone()], &g[r], mean, a, b));
+    let k = InputGrad::new(&sum_g, &sum_gx, m, gamma, var, epsilon);
+    let scale = scales(gamma, var, epsilon);
+    let mut dx = vec![0f32; x.len()];
+    let per_task = ROWS_PER_TASK.div_ceil(group).max(1);
+    let factors: [&[f32]; 6] = [mean, &scale, beta, &k.k_scale, &k.k_mean, &k.k_proj];
+    dx.par_chunks_mut(per_task * group * c).zip(x.par_chunks(per_task * group * c)).zip(pooled.par_chunks(per_task * c).zip(g.par_chunks(per_task * c))).for_each(
+        |((out, xs), (ps, gs))| k_pooled_input_grad(xs, group, ps, gs, out, &factors, &mut vec![0f32; c]),
+    );
+    [dx, k.gamma_grad, k.beta_grad]
 }
 
 impl BatchNormReluBackend for Flex {
@@ -207,6 +386,19 @@ impl BatchNormReluBackend for Flex {
         let (m, c) = dims2(&x, "batch_norm_relu's input");
         let (y, mean, var) = forward_host(&values(&x), c, &values(&gamma), &values(&beta), epsilon);
         (flex_tensor(y, [m, c]), flex_vector(mean), flex_vector(var))
+    }
+
+    fn batch_norm_relu_max_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        group: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (m, c) = dims2(&x, "batch_norm_relu_max's input");
+        assert!(group > 0 && m % group == 0, "batch_norm_relu_max: {m} rows in groups of {group}");
+        let [pooled, at_max, mean, var] = max_forward_host(&values(&x), c, group, &values(&gamma), &values(&beta), epsilon);
+        (flex_tensor(pooled, [m / group, c]), flex_tensor(at_max, [m / group, c]), flex_vector(mean), flex_vector(var))
     }
 }
 
@@ -231,6 +423,15 @@ impl BatchNormReluBackward for Flex {
             &values(&variance),
             epsilon,
         );
+        (flex_tensor(dx, [m, c]), flex_vector(dg), flex_vector(db))
+    }
+
+    fn batch_norm_relu_max_train_backward(p: Pooled<Self>, output_grad: FloatTensor<Self>) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (m, c) = dims2(&p.x, "batch_norm_relu_max's input");
+        let v = |t: &FloatTensor<Self>| values(t).into_owned();
+        let params = [v(&p.gamma), v(&p.beta), v(&p.pooled), v(&p.at_max), v(&p.mean), v(&p.var)];
+        let [gamma, beta, pooled, at_max, mean, var] = params.each_ref().map(|t| t.as_slice());
+        let [dx, dg, db] = max_backward_host(&values(&p.x), c, p.group, [gamma, beta, pooled, at_max, mean, var], p.epsilon, &values(&output_grad));
         (flex_tensor(dx, [m, c]), flex_vector(dg), flex_vector(db))
     }
 }
@@ -283,6 +484,53 @@ impl<B: BatchNormReluBackend + BatchNormReluBackward, C: CheckpointStrategy> Bat
         };
         (out, <Self as AutodiffBackend>::from_inner(mean), <Self as AutodiffBackend>::from_inner(var))
     }
+
+    fn batch_norm_relu_max_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        group: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (xp, xn) = x.into_parts();
+        let (gp, gn) = gamma.into_parts();
+        let (bp, bn) = beta.into_parts();
+        let (pooled, at_max, mean, var) = B::batch_norm_relu_max_train(xp.clone(), gp.clone(), bp.clone(), epsilon, group);
+        let out = match BatchNormReluMaxOp.prepare::<C>([xn, gn, bn]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let state = Pooled { x: xp, gamma: gp, beta: bp, pooled: pooled.clone(), at_max: at_max.clone(), mean: mean.clone(), var: var.clone(), epsilon, group };
+                prep.finish(state, pooled)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(pooled),
+        };
+        let inner = <Self as AutodiffBackend>::from_inner;
+        (out, inner(at_max), inner(mean), inner(var))
+    }
+}
+
+#[derive(Debug)]
+struct BatchNormReluMaxOp;
+
+impl<B: BatchNormReluBackend + BatchNormReluBackward> Backward<B, 3> for BatchNormReluMaxOp {
+    type State = Pooled<B>;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let (dx, dgamma, dbeta) = B::batch_norm_relu_max_train_backward(ops.state, grad);
+        for (node, g) in ops.parents.into_iter().zip([dx, dgamma, dbeta]) {
+            if let Some(node) = node {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
+/// Train-mode BatchNorm + ReLU over the rows of `x` `[rows, channels]`, then the max over each
+/// group of `group` consecutive rows: the pooled `[rows / group, channels]`, and the batch's
+/// mean and biased variance (detached). Only where [`supported`].
+pub fn batch_norm_relu_max_train(x: Tensor<2>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f32, group: usize) -> (Tensor<2>, Tensor<1>, Tensor<1>) {
+    let (pooled, _, mean, var) = Dispatch::batch_norm_relu_max_train(x.into_dispatch(), gamma.into_dispatch(), beta.into_dispatch(), epsilon, group);
+    (Tensor::from_dispatch(pooled), Tensor::<1>::from_dispatch(mean).detach(), Tensor::<1>::from_dispatch(var).detach())
 }
 
 /// Whether [`batch_norm_relu_train`] runs natively on `device` (flex, with or without autodiff).
@@ -299,13 +547,12 @@ pub fn batch_norm_relu_train(x: Tensor<2>, gamma: Tensor<1>, beta: Tensor<1>, ep
 
 #[cfg(test)]
 mod tests {
-    use crate::frustum_pointnet::network::{batch_norm_relu_chunks, batch_norm_relu_rows, batch_norm_rows};
+    use crate::frustum_pointnet::network::{batch_norm_relu_chunks, batch_norm_relu_max_rows, batch_norm_relu_rows, batch_norm_rows, max_pool_groups};
     use crate::flex_host::max_rel;
     use burn::module::Module;
     use burn::nn::{BatchNorm, BatchNormConfig};
     use burn::tensor::activation::relu;
-    use burn::tensor::{Device, Tensor, TensorData};
-
+    use burn::tensor::{Device, Int, Tensor, TensorData};
 
     /// Random inputs of `rows` x `c` (mean `mean`), an output gradient and BatchNorm parameters;
     /// `run` gives, for one way of computing train-mode BatchNorm + ReLU (through autodiff on
@@ -349,7 +596,9 @@ mod tests {
             let bn = bn.fork(&dev).train();
             let x = Tensor::<2>::from_data(self.x.to_data(), &dev).require_grad();
             let y = f(&bn, x.clone());
-            let grads = (y.clone() * Tensor::<2>::from_data(self.g.to_data(), &dev)).sum().backward();
+            // a pooled output has fewer rows: the gradient's first ones
+            let g = Tensor::<2>::from_data(self.g.to_data(), &dev).narrow(0, 0, y.dims()[0]);
+            let grads = (y.clone() * g).sum().backward();
             let row = |t: Tensor<1>| t.unsqueeze_dim::<2>(0);
             [
                 y.inner(),
@@ -406,5 +655,30 @@ mod tests {
             Tensor::cat(ys, 0)
         });
         assert_close(chunked, case.run(composition), [1e-5, 1e-4, 1e-4, 1e-5, 1e-6, 1e-5]);
+    }
+
+    /// The pooled op (BatchNorm + ReLU + the max over groups of rows, as the set-abstraction
+    /// levels end) against the composition and Burn's max: output, gradients, running
+    /// statistics. Each group repeats its first row at its end, as ball query pads a group with
+    /// fewer points than samples: the positive maxima must pass the gradient once, not twice.
+    #[test]
+    fn pooled_batch_norm_relu_equals_the_composition_and_max() {
+        let (groups, group) = (600usize, 15usize);
+        let case = Case::new(groups * 12, 20, 50.0, 3.0);
+        // group q takes rows 12q..12q+12 of x, then its first row three more times
+        let rows: Vec<i64> = (0..groups * group).map(|r| (12 * (r / group) + if r % group < 12 { r % group } else { 0 }) as i64).collect();
+        let padded = |x: Tensor<2>| {
+            let idx = Tensor::<1, Int>::from_data(TensorData::new(rows.clone(), [rows.len()]), &x.device());
+            x.select(0, idx)
+        };
+        let positive = std::cell::Cell::new(0.0f32);
+        let fused = case.run(|bn, x| {
+            let y = batch_norm_relu_max_rows(bn, padded(x), group);
+            positive.set(y.clone().greater_elem(0.0).float().mean().into_scalar());
+            y
+        });
+        assert!((0.5..1.0).contains(&positive.get()), "share of positive pooled outputs {}", positive.get());
+        let reference = case.run(|bn, x| max_pool_groups(relu(batch_norm_rows(bn, padded(x))), group));
+        assert_close(fused, reference, [1e-5, 1e-4, 1e-4, 1e-5, 1e-6, 1e-4]);
     }
 }

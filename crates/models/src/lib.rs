@@ -9,7 +9,8 @@
 //! - What the networks share (no model imports another): [`engine`] (which executor runs, a
 //!   tensor's values on the host), [`fold`] (BatchNorm folding), [`layers`] (the `nn.Sequential`
 //!   entry), [`weights`] (checked loading of safetensors with the checkpoint's names),
-//!   [`cpu_engine`], [`batch_norm_relu`], [`device`].
+//!   [`cpu_engine`], [`device`]; the localizer's fused CPU ops [`batch_norm_relu`],
+//!   [`pointwise`], [`grouped_conv`].
 
 pub mod batch_norm_relu;
 pub mod cpu_engine;
@@ -19,6 +20,7 @@ pub mod faster_rcnn;
 mod flex_host;
 pub mod fold;
 pub mod frustum_pointnet;
+pub mod grouped_conv;
 pub mod layers;
 pub mod point_kernels;
 pub mod pointwise;

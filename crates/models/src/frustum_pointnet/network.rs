@@ -5,7 +5,8 @@
 //!
 //! Layout: every per-point tensor is channels-last, `[points, channels]` with the batch folded
 //! into the rows (batch-major), so each 1x1 conv is one matrix product and the grouping of
-//! PointNet++ is a row gather. The point ops (farthest point sampling, ball query, three-NN)
+//! PointNet++ is a row gather (on the CPU backend fused with the first conv:
+//! [`crate::grouped_conv`]). The point ops (farthest point sampling, ball query, three-NN)
 //! run on the host or on the network's device ([`super::sampler`]); their indices pick rows
 //! here. The same code runs inference (BatchNorm on running statistics) and training (on an
 //! autodiff device, BatchNorm on batch statistics, as PyTorch's `train()`).
@@ -130,6 +131,16 @@ impl ConvBn2d {
         let w = self.conv.weight.val().reshape([o, i]);
         pointwise(x, w, self.conv.bias.as_ref().map(|b| b.val()))
     }
+
+    /// The 1x1 conv of a grouped map, from the points it groups (the CPU backend only, see
+    /// [`crate::grouped_conv`]).
+    fn grouped_conv_only(&self, xyz: Tensor<2>, centres: Tensor<2>, feats: Tensor<2>, groups: crate::grouped_conv::Groups) -> Tensor<2> {
+        let [o, i, _, _] = self.conv.weight.dims();
+        let w = self.conv.weight.val().reshape([o, i]);
+        // a bias of zeros where there is none: a constant, so it gets no gradient
+        let b = self.conv.bias.as_ref().map(|b| b.val()).unwrap_or_else(|| Tensor::zeros([o], &w.device()));
+        crate::grouped_conv::grouped_conv(xyz, centres, feats, w, b, groups)
+    }
 }
 
 impl ConvBn1d {
@@ -192,13 +203,49 @@ pub fn batch_norm_relu_chunks(bn: &BatchNorm, ys: Vec<Tensor<2>>) -> Vec<Tensor<
     centred.into_iter().map(|t| relu(t * scale.clone() + beta.clone())).collect()
 }
 
-/// `run_mlp` over a map held in row chunks, in training mode (statistics over all chunks).
-fn run_mlp_chunks(layers: &[ConvBn2d], mut xs: Vec<Tensor<2>>) -> Vec<Tensor<2>> {
-    for l in layers {
-        let ys = xs.into_iter().map(|x| l.conv_only(x)).collect();
-        xs = batch_norm_relu_chunks(&l.bn, ys);
+/// The max over each group of `ns` consecutive rows of `[rows, C]`.
+pub fn max_pool_groups(y: Tensor<2>, ns: usize) -> Tensor<2> {
+    let [r, c] = y.dims();
+    y.reshape([r / ns, ns, c]).max_dim(1).reshape([r / ns, c])
+}
+
+/// A grouped map's MLP after its first layer's conv (`pre`: that conv's output, in row chunks
+/// of one map), then the max over each group of `ns` rows, per chunk. Several chunks are a
+/// training map too large for one GPU buffer: they share its statistics
+/// ([`batch_norm_relu_chunks`]). Training on the CPU backend takes the map in one chunk, and its
+/// last BatchNorm + ReLU and the max are one operation ([`crate::batch_norm_relu`]), which never
+/// writes the full rectified map.
+fn finish_mlp_pool(layers: &[ConvBn2d], pre: Vec<Tensor<2>>, ns: usize) -> Vec<Tensor<2>> {
+    let mut xs = pre;
+    for (i, l) in layers.iter().enumerate() {
+        if i > 0 {
+            xs = xs.into_iter().map(|x| l.conv_only(x)).collect();
+        }
+        if i + 1 == layers.len() && xs.len() == 1 {
+            return vec![batch_norm_relu_max_rows(&l.bn, xs.pop().expect("one chunk"), ns)];
+        }
+        xs = batch_norm_relu_chunks(&l.bn, xs);
     }
-    xs
+    xs.into_iter().map(|y| max_pool_groups(y, ns)).collect()
+}
+
+/// `max_pool_groups(batch_norm_relu_rows(bn, x), ns)`. In training on the CPU backend, one
+/// fused operation ([`crate::batch_norm_relu`]) that never writes the rectified map.
+pub fn batch_norm_relu_max_rows(bn: &BatchNorm, x: Tensor<2>, ns: usize) -> Tensor<2> {
+    let device = x.device();
+    if !(device.is_autodiff() && bn.training.is_enabled() && crate::batch_norm_relu::supported(&device)) {
+        return max_pool_groups(batch_norm_relu_rows(bn, x), ns);
+    }
+    let [m, c] = x.dims();
+    let (pooled, mean, var) = crate::batch_norm_relu::batch_norm_relu_max_train(x, bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, ns);
+    update_running_stats(bn, mean, var, m, c);
+    pooled
+}
+
+/// Row indices on the host (the CPU backend's own memory: no device read).
+fn host_indices(t: &Tensor<1, Int>) -> Result<Vec<i64>, Error> {
+    let data = t.clone().try_into_data().map_err(|e| Error::Backend(format!("row indices: {e:?}")))?;
+    data.convert::<i64>().try_into_vec::<i64>().map_err(|e| Error::Backend(format!("row indices: {e:?}")))
 }
 
 fn run_mlp(layers: &[ConvBn2d], mut x: Tensor<2>) -> Tensor<2> {
@@ -308,53 +355,59 @@ impl PointSa {
                 Some(f) => Tensor::cat(vec![xyz_t.clone(), f.clone()], 1),
                 None => xyz_t.clone(),
             };
-            let y = run_mlp(&self.mlps[0], x);
-            let c = y.dims()[1];
-            let y = y.reshape([batch, n, c]).max_dim(1).reshape([batch, c]);
+            let layers = &self.mlps[0];
+            let first = layers.first().ok_or_else(|| Error::Config("a set-abstraction MLP without layers".into()))?;
+            let y = finish_mlp_pool(layers, vec![first.conv_only(x)], n).pop().expect("one chunk");
             return Ok(Level { n: 1, xyz: None, feats: Some(y), fps: None });
         };
         let picks = ops.furthest_point_sample(xyz, batch, n, np)?;
         let new_xyz_t = picks.xyz.t.clone();
+        let cpu = crate::batch_norm_relu::supported(&device);
         let mut outs = Vec::with_capacity(cfg.scales.len());
         for (scale, layers) in cfg.scales.iter().zip(&self.mlps) {
             let ns = scale.nsample;
+            let first = layers.first().ok_or_else(|| Error::Config("a set-abstraction MLP without layers".into()))?;
             let idx = ops.ball_query(xyz, &picks.xyz, batch, n, np, scale.radius, ns)?;
             // The grouped maps are the network's largest tensors (release: 128 centres x 128
             // samples x 128 channels per frustum). They go through in chunks of frustums that
             // keep each map under GROUP_BYTES (lavapipe binds at most 128 MiB). At inference
             // BatchNorm on running statistics makes that exact; in training the chunks share
             // the whole batch's statistics (`batch_norm_relu_chunks`). Training on the CPU
-            // backend (no binding limit) takes the whole batch at once, for its fused op.
+            // backend (no binding limit) takes the whole batch at once, for its fused ops.
             let widest = scale.mlp.iter().copied().max().unwrap_or(1).max(3 + input.feats.as_ref().map_or(0, |f| f.dims()[1]));
             let per_frustum = np * ns * widest * 4;
-            let training = device.is_autodiff() && layers.first().is_some_and(|l| l.bn.training.is_enabled());
-            let chunk = if training && crate::batch_norm_relu::supported(&device) {
-                batch
-            } else {
-                (GROUP_BYTES / per_frustum.max(1)).clamp(1, batch)
+            let training = device.is_autodiff() && first.bn.training.is_enabled();
+            let chunk = if training && cpu { batch } else { (GROUP_BYTES / per_frustum.max(1)).clamp(1, batch) };
+            // on the CPU backend the grouping and the first conv are one op, on host indices
+            let host_idx = match (&input.feats, cpu) {
+                (Some(_), true) => Some(host_indices(&idx)?),
+                _ => None,
             };
-            let group = |b0: usize| -> Tensor<2> {
+            // the first layer's conv of chunk b0's grouped map
+            let first_conv = |b0: usize| -> Tensor<2> {
                 let nb = chunk.min(batch - b0);
+                let centres = new_xyz_t.clone().narrow(0, b0 * np, nb * np);
+                if let (Some(all), Some(f)) = (&host_idx, &input.feats) {
+                    let rows = all[b0 * np * ns..(b0 + nb) * np * ns].iter().map(|&r| (r as usize - b0 * n) as u32).collect();
+                    let groups = crate::grouped_conv::Groups { rows: std::sync::Arc::new(rows), per_centre: ns };
+                    let points = |t: &Tensor<2>| t.clone().narrow(0, b0 * n, nb * n);
+                    return first.grouped_conv_only(points(xyz_t), centres, points(f), groups);
+                }
                 let gather = idx.clone().narrow(0, b0 * np * ns, nb * np * ns);
                 // QueryAndGroup: xyz relative to the centre, then the features
                 let grouped = xyz_t.clone().select(0, gather.clone()).reshape([nb * np, ns, 3]);
-                let centres = new_xyz_t.clone().narrow(0, b0 * np, nb * np).reshape([nb * np, 1, 3]);
-                let diff = (grouped - centres).reshape([nb * np * ns, 3]);
-                match &input.feats {
+                let diff = (grouped - centres.reshape([nb * np, 1, 3])).reshape([nb * np * ns, 3]);
+                first.conv_only(match &input.feats {
                     Some(f) => Tensor::cat(vec![diff, f.clone().select(0, gather)], 1),
                     None => diff,
-                }
-            };
-            let pool = |y: Tensor<2>| -> Tensor<2> {
-                let [r, c] = y.dims();
-                y.reshape([r / ns, ns, c]).max_dim(1).reshape([r / ns, c])
+                })
             };
             let starts = (0..batch).step_by(chunk);
             let mut pooled: Vec<Tensor<2>> = if training {
-                run_mlp_chunks(layers, starts.map(group).collect()).into_iter().map(pool).collect()
+                finish_mlp_pool(layers, starts.map(first_conv).collect(), ns)
             } else {
                 // one chunk's grouped map at a time
-                starts.map(|b0| pool(run_mlp(layers, group(b0)))).collect()
+                starts.flat_map(|b0| finish_mlp_pool(layers, vec![first_conv(b0)], ns)).collect()
             };
             outs.push(if pooled.len() == 1 { pooled.pop().expect("one chunk") } else { Tensor::cat(pooled, 0) });
         }
