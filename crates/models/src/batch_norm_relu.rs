@@ -64,12 +64,13 @@ pub trait BatchNormReluBackend: Backend {
 /// The backward of [`BatchNormReluBackend::batch_norm_relu_train`], on the inner backend that the
 /// autodiff node calls (never dispatched from a tensor, so not part of the extension).
 pub trait BatchNormReluBackward: Backend {
-    /// The gradients for `x`, `gamma` and `beta`, from the forward's input, output and
-    /// statistics and the output's gradient.
+    /// The gradients for `x`, `gamma` and `beta`, from the forward's input, parameters and
+    /// statistics and the output's gradient (the ReLU's mask is recomputed from the input: one
+    /// pass less over the map than reading the output).
     fn batch_norm_relu_train_backward(
         x: FloatTensor<Self>,
-        output: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
         mean: FloatTensor<Self>,
         variance: FloatTensor<Self>,
         epsilon: f32,
@@ -122,15 +123,18 @@ kernel! {
 }
 
 kernel! {
-    /// Adds the gradient through the ReLU, `g' = g where y > 0`, and `g' * (x - mean)` to `a`
-    /// and `b` (f64).
-    fn k_grad_sums(x: &[f32], y: &[f32], g: &[f32], mean: &[f32], a: &mut [f64], b: &mut [f64]) {
+    /// Adds the gradient through the ReLU, `g' = g where the output is positive` (the output's
+    /// expression of [`k_output`] before its max), and `g' * (x - mean)` to `a` and `b` (f64).
+    fn k_grad_sums(x: &[f32], g: &[f32], bn: &[&[f32]; 3], a: &mut [f64], b: &mut [f64]) {
+        let [mean, scale, beta] = *bn;
         let c = mean.len();
-        for ((xr, yr), gr) in x.chunks_exact(c).zip(y.chunks_exact(c)).zip(g.chunks_exact(c)) {
-            for (((((sa, sb), &v), &out), &gv), &mu) in a.iter_mut().zip(b.iter_mut()).zip(xr).zip(yr).zip(gr).zip(mean) {
-                let gi = if out > 0.0 { gv } else { 0.0 };
-                *sa += gi as f64;
-                *sb += (gi * (v - mu)) as f64;
+        let (scale, beta, a, b) = (&scale[..c], &beta[..c], &mut a[..c], &mut b[..c]);
+        for (xr, gr) in x.chunks_exact(c).zip(g.chunks_exact(c)) {
+            let (xr, gr) = (&xr[..c], &gr[..c]);
+            for j in 0..c {
+                let gi = if (xr[j] - mean[j]) * scale[j] + beta[j] > 0.0 { gr[j] } else { 0.0 };
+                a[j] += gi as f64;
+                b[j] += (gi * (xr[j] - mean[j])) as f64;
             }
         }
     }
@@ -138,21 +142,14 @@ kernel! {
 
 kernel! {
     /// `dx = k_scale * (g' - k_mean - (x - mean) * k_proj)`, row by row.
-    fn k_input_grad(
-        x: &[f32],
-        y: &[f32],
-        g: &[f32],
-        dx: &mut [f32],
-        mean: &[f32],
-        k_scale: &[f32],
-        k_mean: &[f32],
-        k_proj: &[f32],
-    ) {
+    fn k_input_grad(x: &[f32], g: &[f32], dx: &mut [f32], bn: &[&[f32]; 6]) {
+        let [mean, scale, beta, k_scale, k_mean, k_proj] = *bn;
         let c = mean.len();
-        let rows = x.chunks_exact(c).zip(y.chunks_exact(c)).zip(g.chunks_exact(c)).zip(dx.chunks_exact_mut(c));
-        for (((xr, yr), gr), dr) in rows {
+        let [scale, beta, k_scale, k_mean, k_proj] = [scale, beta, k_scale, k_mean, k_proj].map(|v| &v[..c]);
+        for ((xr, gr), dr) in x.chunks_exact(c).zip(g.chunks_exact(c)).zip(dx.chunks_exact_mut(c)) {
+            let (xr, gr, dr) = (&xr[..c], &gr[..c], &mut dr[..c]);
             for j in 0..c {
-                let gi = if yr[j] > 0.0 { gr[j] } else { 0.0 };
+                let gi = if (xr[j] - mean[j]) * scale[j] + beta[j] > 0.0 { gr[j] } else { 0.0 };
                 dr[j] = k_scale[j] * (gi - k_mean[j] - (xr[j] - mean[j]) * k_proj[j]);
             }
         }
@@ -199,22 +196,20 @@ pub fn forward_host(x: &[f32], c: usize, gamma: &[f32], beta: &[f32], epsilon: f
 #[allow(clippy::too_many_arguments)]
 pub fn backward_host(
     x: &[f32],
-    y: &[f32],
     g: &[f32],
     c: usize,
-    gamma: &[f32],
-    mean: &[f32],
-    var: &[f32],
+    [gamma, beta, mean, var]: [&[f32]; 4],
     epsilon: f32,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let m = x.len() / c;
-    let (sum_g, sum_gx) = channel_sums(x.len(), c, |r, a, b| k_grad_sums(&x[r.clone()], &y[r.clone()], &g[r], mean, a, b));
+    let scale = scales(gamma, var, epsilon);
+    let forward: [&[f32]; 3] = [mean, &scale, beta];
+    let (sum_g, sum_gx) = channel_sums(x.len(), c, |r, a, b| k_grad_sums(&x[r.clone()], &g[r], &forward, a, b));
     let k = InputGrad::new(&sum_g, &sum_gx, m, gamma, var, epsilon);
     let mut dx = vec![0f32; x.len()];
     let chunk = ROWS_PER_TASK * c;
-    dx.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).zip(y.par_chunks(chunk).zip(g.par_chunks(chunk))).for_each(
-        |((out, xs), (ys, gs))| k_input_grad(xs, ys, gs, out, mean, &k.k_scale, &k.k_mean, &k.k_proj),
-    );
+    let factors: [&[f32]; 6] = [mean, &scale, beta, &k.k_scale, &k.k_mean, &k.k_proj];
+    dx.par_chunks_mut(chunk).zip(x.par_chunks(chunk).zip(g.par_chunks(chunk))).for_each(|(out, (xs, gs))| k_input_grad(xs, gs, out, &factors));
     (dx, k.gamma_grad, k.beta_grad)
 }
 
@@ -405,24 +400,17 @@ impl BatchNormReluBackend for Flex {
 impl BatchNormReluBackward for Flex {
     fn batch_norm_relu_train_backward(
         x: FloatTensor<Self>,
-        output: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
         mean: FloatTensor<Self>,
         variance: FloatTensor<Self>,
         epsilon: f32,
         output_grad: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let (m, c) = dims2(&x, "batch_norm_relu's input");
-        let (dx, dg, db) = backward_host(
-            &values(&x),
-            &values(&output),
-            &values(&output_grad),
-            c,
-            &values(&gamma),
-            &values(&mean),
-            &values(&variance),
-            epsilon,
-        );
+        let params = [values(&gamma), values(&beta), values(&mean), values(&variance)];
+        let [gamma, beta, mean, var] = params.each_ref().map(|t| t.as_ref());
+        let (dx, dg, db) = backward_host(&values(&x), &values(&output_grad), c, [gamma, beta, mean, var], epsilon);
         (flex_tensor(dx, [m, c]), flex_vector(dg), flex_vector(db))
     }
 
@@ -440,7 +428,7 @@ impl BatchNormReluBackward for Flex {
 struct BatchNormReluOp;
 
 impl<B: BatchNormReluBackend + BatchNormReluBackward> Backward<B, 3> for BatchNormReluOp {
-    /// The forward's input, output, gamma, mean and variance, and epsilon.
+    /// The forward's input, gamma, beta, mean and variance, and epsilon.
     type State = (
         B::FloatTensorPrimitive,
         B::FloatTensorPrimitive,
@@ -453,8 +441,8 @@ impl<B: BatchNormReluBackend + BatchNormReluBackward> Backward<B, 3> for BatchNo
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let [node_x, node_gamma, node_beta] = ops.parents;
         let grad = grads.consume::<B>(&ops.node);
-        let (x, y, gamma, mean, var, epsilon) = ops.state;
-        let (dx, dgamma, dbeta) = B::batch_norm_relu_train_backward(x, y, gamma, mean, var, epsilon, grad);
+        let (x, gamma, beta, mean, var, epsilon) = ops.state;
+        let (dx, dgamma, dbeta) = B::batch_norm_relu_train_backward(x, gamma, beta, mean, var, epsilon, grad);
         if let Some(node) = node_x {
             grads.register::<B>(node.id, dx);
         }
@@ -477,9 +465,9 @@ impl<B: BatchNormReluBackend + BatchNormReluBackward, C: CheckpointStrategy> Bat
         let (xp, xn) = x.into_parts();
         let (gp, gn) = gamma.into_parts();
         let (bp, bn) = beta.into_parts();
-        let (y, mean, var) = B::batch_norm_relu_train(xp.clone(), gp.clone(), bp, epsilon);
+        let (y, mean, var) = B::batch_norm_relu_train(xp.clone(), gp.clone(), bp.clone(), epsilon);
         let out = match BatchNormReluOp.prepare::<C>([xn, gn, bn]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish((xp, y.clone(), gp, mean.clone(), var.clone(), epsilon), y),
+            OpsKind::Tracked(prep) => prep.finish((xp, gp, bp, mean.clone(), var.clone(), epsilon), y),
             OpsKind::UnTracked(prep) => prep.finish(y),
         };
         (out, <Self as AutodiffBackend>::from_inner(mean), <Self as AutodiffBackend>::from_inner(var))

@@ -1,7 +1,10 @@
 //! The released localizer's training step on the CPU (flex + autodiff) at batch 32, against its
 //! arithmetic: per step the products' FLOPs (forward and backward,
-//! `FrustumPointNetConfig::forward_flops` x 3), the time, and the time those FLOPs take at the
-//! `gemm` rate measured in the same run (before and after the steps; the faster counts).
+//! `FrustumPointNetConfig::forward_flops` x 3, the products as the release computes them: on the
+//! CPU backend the grouped first convs take their features' part once per point, about 55 GFLOP
+//! a step fewer), the time, and the time those FLOPs take at the `gemm` rate measured in the same
+//! run (before the steps and after each; the fastest counts, as this kind of shared VM's rate
+//! moves from minute to minute).
 //!
 //! `cargo bench --workspace --bench train_step`: the frustums of the shared KITTI frames of the
 //! train split (`../shared` beside the checkout, or `HLCF_SHARED`), cut as `hlcf train-localizer`
@@ -37,7 +40,7 @@ fn main() {
     let flex = Device::flex();
     flex.seed(3);
     let mut trainer = Trainer::new(cfg.clone(), FrustumPointNetNet::init(&cfg, &flex), OptimConfig::default(), &flex);
-    let rate_before = roofline::gemm_roofline();
+    let mut rate = roofline::gemm_roofline();
     let mut rows = Vec::new();
     for (k, chunk) in samples.chunks(batch).take(steps + 1).enumerate() {
         let mut draws = SeededDraws::new(k as u64);
@@ -49,8 +52,8 @@ fn main() {
         if k > 0 {
             rows.push((s, flops, b.n, r.forward.s));
         }
+        rate = rate.max(roofline::gemm_roofline());
     }
-    let rate = rate_before.max(roofline::gemm_roofline());
     println!("gemm roofline (same run): {rate:.1} GFLOP/s");
     println!("| step | points n | box-net points s | GFLOP | time ms | at the roofline ms | time / arithmetic |");
     println!("| --- | --- | --- | --- | --- | --- | --- |");
