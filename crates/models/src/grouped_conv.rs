@@ -111,7 +111,7 @@ fn feature_products(feats: &[f32], w: &[f32], d: Dims) -> Vec<f32> {
 
 kernel! {
     /// Output rows `y` (the rows of `first` on): `b + p[point] + (xyz[point] - centre) Wx^T`.
-    fn k_rows(y: &mut [f32], first: usize, rows: &[u32], per: usize, p: &[f32], xyz: &[f32], centres: &[f32], wx: &[Vec<f32>; 3], b: &[f32]) {
+    fn k_rows(y: &mut [std::mem::MaybeUninit<f32>], first: usize, rows: &[u32], per: usize, p: &[f32], xyz: &[f32], centres: &[f32], wx: &[Vec<f32>; 3], b: &[f32]) {
         let c = b.len();
         // equal lengths up front, so that the loops below carry no bounds checks
         let wx = [&wx[0][..c], &wx[1][..c], &wx[2][..c]];
@@ -122,7 +122,7 @@ kernel! {
             let d = [xyz[3 * i] - centres[3 * q], xyz[3 * i + 1] - centres[3 * q + 1], xyz[3 * i + 2] - centres[3 * q + 2]];
             let (pr, out) = (&p[i * c..(i + 1) * c], &mut out[..c]);
             for o in 0..c {
-                out[o] = b[o] + pr[o] + (d[0] * wx[0][o] + d[1] * wx[1][o] + d[2] * wx[2][o]);
+                out[o].write(b[o] + pr[o] + (d[0] * wx[0][o] + d[1] * wx[1][o] + d[2] * wx[2][o]));
             }
         }
     }
@@ -134,17 +134,15 @@ pub fn forward_host(xyz: &[f32], centres: &[f32], feats: &[f32], w: &[f32], b: &
     let rows = groups.rows.len();
     let p = feature_products(feats, w, d);
     let wx = coordinate_columns(w, d);
+    // written in place of a zero-filled map: a pass less over the largest maps
     let mut y: Vec<f32> = Vec::with_capacity(rows * d.c);
-    // SAFETY: every element is written by k_rows below before anyone reads it (f32 has no
-    // invalid bit patterns either); saves a zero-filling pass over the largest map
-    #[allow(clippy::uninit_vec)]
-    unsafe {
-        y.set_len(rows * d.c)
-    };
     let task = ROWS_PER_TASK.div_ceil(groups.per_centre) * groups.per_centre;
-    y.par_chunks_mut(task * d.c).enumerate().for_each(|(t, out)| {
+    y.spare_capacity_mut()[..rows * d.c].par_chunks_mut(task * d.c).enumerate().for_each(|(t, out)| {
         k_rows(out, t * task, &groups.rows, groups.per_centre, &p, xyz, centres, &wx, b)
     });
+    // SAFETY: k_rows wrote every element of the first rows * C (whole rows of C, each chunk a
+    // whole number of rows)
+    unsafe { y.set_len(rows * d.c) };
     y
 }
 
