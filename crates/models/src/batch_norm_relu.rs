@@ -5,8 +5,8 @@
 //! and each is a full pass over the map forward and again backward (about 35 passes and as many
 //! fresh buffers); the localizer's largest maps are 0.5M rows x 128 channels. Here the forward
 //! is two passes (statistics, then the normalised and rectified output) and the backward two
-//! (the two per-channel sums, then the input gradient), with f64 accumulators as PyTorch's CPU
-//! kernels use. Burn's own `batch_norm_train` is one autodiff node too, but flex runs its
+//! (the two per-channel sums, then the input gradient); the sums go into f64 accumulators as
+//! PyTorch's CPU kernels do, after runs of [`F32_RUN`] rows in f32. Burn's own `batch_norm_train` is one autodiff node too, but flex runs its
 //! default body (strided copies and a pass per primitive op), which measured slower than the
 //! composition (`cargo bench --workspace --bench batch_norm`).
 //!
@@ -34,7 +34,7 @@ use crate::simd::kernel;
 use rayon::prelude::*;
 
 /// Rows per task of the parallel passes.
-const ROWS_PER_TASK: usize = 4096;
+pub(crate) const ROWS_PER_TASK: usize = 4096;
 
 #[backend_extension(Flex, Autodiff)]
 pub trait BatchNormReluBackend: Backend {
@@ -59,6 +59,20 @@ pub trait BatchNormReluBackend: Backend {
         epsilon: f32,
         group: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
+    /// [`BatchNormReluBackend::batch_norm_relu_max_train`] with the batch's mean and biased
+    /// variance of `x` given (computed by the op that wrote `x`,
+    /// [`crate::normalized_conv`]): the pooled output and the input at each maximum. The
+    /// backward treats them as the statistics of `x`, so they must be exactly that.
+    fn batch_norm_relu_max_given(
+        x: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        group: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
 }
 
 /// The backward of [`BatchNormReluBackend::batch_norm_relu_train`], on the inner backend that the
@@ -96,15 +110,35 @@ pub struct Pooled<B: Backend> {
     pub group: usize,
 }
 
+/// Rows summed in f32 before their sums go into the f64 accumulators: the per-channel sums
+/// were bound by f64 conversions and adds, and a run of 8 values loses at most 7 roundings of
+/// f32 (about 4e-7 of its absolute sum) before f64 takes over.
+pub(crate) const F32_RUN: usize = 8;
+
 kernel! {
-    /// Adds `x - shift` and its square, row by row, to `a` and `b` (f64).
-    fn k_shifted_sums(x: &[f32], shift: &[f32], a: &mut [f64], b: &mut [f64]) {
+    /// Adds `x - shift` and its square, row by row, to `a` and `b` (f64 beyond runs of
+    /// [`F32_RUN`] rows).
+    pub(crate) fn k_shifted_sums(x: &[f32], shift: &[f32], a: &mut [f64], b: &mut [f64]) {
         let c = shift.len();
-        for row in x.chunks_exact(c) {
-            for (((sa, sb), &v), &s) in a.iter_mut().zip(b.iter_mut()).zip(row).zip(shift) {
-                let d = (v - s) as f64;
-                *sa += d;
-                *sb += d * d;
+        if c == 0 {
+            return;
+        }
+        let (a, b) = (&mut a[..c], &mut b[..c]);
+        let (mut ra, mut rb) = (vec![0f32; c], vec![0f32; c]);
+        for run in x.chunks(F32_RUN * c) {
+            ra.fill(0.0);
+            rb.fill(0.0);
+            for row in run.chunks_exact(c) {
+                let row = &row[..c];
+                for j in 0..c {
+                    let d = row[j] - shift[j];
+                    ra[j] += d;
+                    rb[j] += d * d;
+                }
+            }
+            for j in 0..c {
+                a[j] += ra[j] as f64;
+                b[j] += rb[j] as f64;
             }
         }
     }
@@ -112,7 +146,7 @@ kernel! {
 
 kernel! {
     /// `y = max(0, (x - mean) * scale + beta)`, row by row.
-    fn k_output(x: &[f32], y: &mut [f32], mean: &[f32], scale: &[f32], beta: &[f32]) {
+    pub(crate) fn k_output(x: &[f32], y: &mut [f32], mean: &[f32], scale: &[f32], beta: &[f32]) {
         let c = mean.len();
         for (yr, xr) in y.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
             for ((((o, &v), &mu), &k), &b) in yr.iter_mut().zip(xr).zip(mean).zip(scale).zip(beta) {
@@ -124,17 +158,64 @@ kernel! {
 
 kernel! {
     /// Adds the gradient through the ReLU, `g' = g where the output is positive` (the output's
-    /// expression of [`k_output`] before its max), and `g' * (x - mean)` to `a` and `b` (f64).
-    fn k_grad_sums(x: &[f32], g: &[f32], bn: &[&[f32]; 3], a: &mut [f64], b: &mut [f64]) {
+    /// expression of [`k_output`] before its max), and `g' * (x - mean)` to `a` and `b` (f64
+    /// beyond runs of [`F32_RUN`] rows).
+    pub(crate) fn k_grad_sums(x: &[f32], g: &[f32], bn: &[&[f32]; 3], a: &mut [f64], b: &mut [f64]) {
         let [mean, scale, beta] = *bn;
         let c = mean.len();
+        if c == 0 {
+            return;
+        }
         let (scale, beta, a, b) = (&scale[..c], &beta[..c], &mut a[..c], &mut b[..c]);
-        for (xr, gr) in x.chunks_exact(c).zip(g.chunks_exact(c)) {
-            let (xr, gr) = (&xr[..c], &gr[..c]);
+        let (mut ra, mut rb) = (vec![0f32; c], vec![0f32; c]);
+        for (xs, gs) in x.chunks(F32_RUN * c).zip(g.chunks(F32_RUN * c)) {
+            ra.fill(0.0);
+            rb.fill(0.0);
+            for (xr, gr) in xs.chunks_exact(c).zip(gs.chunks_exact(c)) {
+                let (xr, gr) = (&xr[..c], &gr[..c]);
+                for j in 0..c {
+                    let gi = if (xr[j] - mean[j]) * scale[j] + beta[j] > 0.0 { gr[j] } else { 0.0 };
+                    ra[j] += gi;
+                    rb[j] += gi * (xr[j] - mean[j]);
+                }
+            }
             for j in 0..c {
-                let gi = if (xr[j] - mean[j]) * scale[j] + beta[j] > 0.0 { gr[j] } else { 0.0 };
-                a[j] += gi as f64;
-                b[j] += (gi * (xr[j] - mean[j])) as f64;
+                a[j] += ra[j] as f64;
+                b[j] += rb[j] as f64;
+            }
+        }
+    }
+}
+
+kernel! {
+    /// [`k_output`] of `x` into `y` and, in the same pass, [`k_grad_sums`] of `x` and `g` into
+    /// `sums`.
+    pub(crate) fn k_output_and_grad_sums(x: &[f32], g: &[f32], bn: &[&[f32]; 3], y: &mut [f32], sums: [&mut [f64]; 2]) {
+        let [mean, scale, beta] = *bn;
+        let c = mean.len();
+        if c == 0 {
+            return;
+        }
+        let [a, b] = sums;
+        let (scale, beta, a, b) = (&scale[..c], &beta[..c], &mut a[..c], &mut b[..c]);
+        let (mut ra, mut rb) = (vec![0f32; c], vec![0f32; c]);
+        let runs = x.chunks(F32_RUN * c).zip(g.chunks(F32_RUN * c)).zip(y.chunks_mut(F32_RUN * c));
+        for ((xs, gs), ys) in runs {
+            ra.fill(0.0);
+            rb.fill(0.0);
+            for ((xr, gr), yr) in xs.chunks_exact(c).zip(gs.chunks_exact(c)).zip(ys.chunks_exact_mut(c)) {
+                let (xr, gr, yr) = (&xr[..c], &gr[..c], &mut yr[..c]);
+                for j in 0..c {
+                    let t = (xr[j] - mean[j]) * scale[j] + beta[j];
+                    yr[j] = t.max(0.0);
+                    let gi = if t > 0.0 { gr[j] } else { 0.0 };
+                    ra[j] += gi;
+                    rb[j] += gi * (xr[j] - mean[j]);
+                }
+            }
+            for j in 0..c {
+                a[j] += ra[j] as f64;
+                b[j] += rb[j] as f64;
             }
         }
     }
@@ -151,6 +232,22 @@ kernel! {
             for j in 0..c {
                 let gi = if (xr[j] - mean[j]) * scale[j] + beta[j] > 0.0 { gr[j] } else { 0.0 };
                 dr[j] = k_scale[j] * (gi - k_mean[j] - (xr[j] - mean[j]) * k_proj[j]);
+            }
+        }
+    }
+}
+
+kernel! {
+    /// [`k_input_grad`] in place: `g` (the gradient after BatchNorm + ReLU) becomes the input's.
+    pub(crate) fn k_input_grad_in_place(x: &[f32], g: &mut [f32], bn: &[&[f32]; 6]) {
+        let [mean, scale, beta, k_scale, k_mean, k_proj] = *bn;
+        let c = mean.len();
+        let [scale, beta, k_scale, k_mean, k_proj] = [scale, beta, k_scale, k_mean, k_proj].map(|v| &v[..c]);
+        for (xr, gr) in x.chunks_exact(c).zip(g.chunks_exact_mut(c)) {
+            let (xr, gr) = (&xr[..c], &mut gr[..c]);
+            for j in 0..c {
+                let gi = if (xr[j] - mean[j]) * scale[j] + beta[j] > 0.0 { gr[j] } else { 0.0 };
+                gr[j] = k_scale[j] * (gi - k_mean[j] - (xr[j] - mean[j]) * k_proj[j]);
             }
         }
     }
@@ -293,43 +390,89 @@ kernel! {
     }
 }
 
-/// The batch's mean and biased variance over the rows of `x` `[rows, c]`, from one pass of
-/// sums of the deviations from the first row (close to the mean, so the variance loses nothing
-/// to cancellation) and of their squares, in f64.
-fn statistics(x: &[f32], c: usize) -> (Vec<f32>, Vec<f32>) {
-    let m = x.len() / c;
-    if m == 0 {
-        return (vec![f32::NAN; c], vec![f32::NAN; c]);
+/// Per-channel moments of a run of rows, for the batch statistics: the sums of the deviations
+/// from the run's first row (close to the mean, so the variance loses nothing to cancellation)
+/// and of their squares, in f64. Runs are merged in a fixed order (Chan's pairwise formula), so
+/// the statistics do not depend on the thread count.
+#[derive(Debug, Clone)]
+pub(crate) struct Moments {
+    rows: usize,
+    shift: Vec<f32>,
+    s1: Vec<f64>,
+    s2: Vec<f64>,
+}
+
+impl Moments {
+    pub(crate) fn new(c: usize) -> Self {
+        Moments { rows: 0, shift: Vec::new(), s1: vec![0.0; c], s2: vec![0.0; c] }
     }
-    let shift = &x[..c];
-    let (s1, s2) = channel_sums(x.len(), c, |r, a, b| k_shifted_sums(&x[r], shift, a, b));
-    let mut mean = vec![0f32; c];
-    let mut var = vec![0f32; c];
-    for j in 0..c {
-        let d = s1[j] / m as f64;
-        mean[j] = (shift[j] as f64 + d) as f32;
-        var[j] = (s2[j] / m as f64 - d * d).max(0.0) as f32;
+
+    /// Adds the rows of `x` (`[rows, c]`).
+    pub(crate) fn add(&mut self, x: &[f32]) {
+        let c = self.s1.len();
+        if x.len() < c || c == 0 {
+            return;
+        }
+        if self.rows == 0 {
+            self.shift = x[..c].to_vec();
+        }
+        self.rows += x.len() / c;
+        k_shifted_sums(x, &self.shift, &mut self.s1, &mut self.s2);
     }
-    (mean, var)
+
+    /// The mean and biased variance of every run's rows, merged in order.
+    pub(crate) fn merge(c: usize, runs: impl IntoIterator<Item = Moments>) -> (Vec<f32>, Vec<f32>) {
+        let (mut n, mut mean, mut m2) = (0f64, vec![0f64; c], vec![0f64; c]);
+        for run in runs.into_iter().filter(|r| r.rows > 0) {
+            let nb = run.rows as f64;
+            let total = n + nb;
+            for j in 0..c {
+                let d = run.s1[j] / nb;
+                let (mean_b, m2_b) = (run.shift[j] as f64 + d, (run.s2[j] - run.s1[j] * d).max(0.0));
+                let delta = mean_b - mean[j];
+                mean[j] += delta * nb / total;
+                m2[j] += m2_b + delta * delta * n * nb / total;
+            }
+            n = total;
+        }
+        if n == 0.0 {
+            return (vec![f32::NAN; c], vec![f32::NAN; c]);
+        }
+        (mean.iter().map(|&v| v as f32).collect(), m2.iter().map(|&v| (v / n) as f32).collect())
+    }
+}
+
+/// The batch's mean and biased variance over the rows of `x` `[rows, c]` ([`Moments`] of tasks
+/// of rows).
+pub(crate) fn statistics(x: &[f32], c: usize) -> (Vec<f32>, Vec<f32>) {
+    let runs: Vec<Moments> = x
+        .par_chunks((ROWS_PER_TASK * c).max(1))
+        .map(|part| {
+            let mut m = Moments::new(c);
+            m.add(part);
+            m
+        })
+        .collect();
+    Moments::merge(c, runs)
 }
 
 /// `gamma / sqrt(var + eps)` per channel.
-fn scales(gamma: &[f32], var: &[f32], epsilon: f32) -> Vec<f32> {
+pub(crate) fn scales(gamma: &[f32], var: &[f32], epsilon: f32) -> Vec<f32> {
     gamma.iter().zip(var).map(|(g, v)| g / (v + epsilon).sqrt()).collect()
 }
 
 /// The backward's per-channel factors from the sums of `g'` and `g' (x - mean)`:
 /// `dx = k_scale * (g' - k_mean - (x - mean) * k_proj)`; with the gamma and beta gradients.
-struct InputGrad {
-    k_scale: Vec<f32>,
-    k_mean: Vec<f32>,
-    k_proj: Vec<f32>,
-    gamma_grad: Vec<f32>,
-    beta_grad: Vec<f32>,
+pub(crate) struct InputGrad {
+    pub(crate) k_scale: Vec<f32>,
+    pub(crate) k_mean: Vec<f32>,
+    pub(crate) k_proj: Vec<f32>,
+    pub(crate) gamma_grad: Vec<f32>,
+    pub(crate) beta_grad: Vec<f32>,
 }
 
 impl InputGrad {
-    fn new(sum_g: &[f64], sum_gx: &[f64], m: usize, gamma: &[f32], var: &[f32], epsilon: f32) -> Self {
+    pub(crate) fn new(sum_g: &[f64], sum_gx: &[f64], m: usize, gamma: &[f32], var: &[f32], epsilon: f32) -> Self {
         let c = gamma.len();
         let inv_std: Vec<f32> = var.iter().map(|v| 1.0 / (v + epsilon).sqrt()).collect();
         InputGrad {
@@ -346,14 +489,20 @@ impl InputGrad {
 /// The pooled forward on host slices: pooled output, input at the maxima, mean, biased variance.
 pub fn max_forward_host(x: &[f32], c: usize, group: usize, gamma: &[f32], beta: &[f32], epsilon: f32) -> [Vec<f32>; 4] {
     let (mean, var) = statistics(x, c);
+    let [pooled, at_max] = max_forward_given(x, c, group, [&mean, &var, gamma, beta], epsilon);
+    [pooled, at_max, mean, var]
+}
+
+/// The pooled forward with the statistics given: pooled output, input at the maxima.
+pub fn max_forward_given(x: &[f32], c: usize, group: usize, [mean, var, gamma, beta]: [&[f32]; 4], epsilon: f32) -> [Vec<f32>; 2] {
     let scale = scales(gamma, &var, epsilon);
     let groups = x.len() / (c * group);
     let (mut pooled, mut at_max) = (vec![0f32; groups * c], vec![0f32; groups * c]);
     let per_task = ROWS_PER_TASK.div_ceil(group).max(1);
     pooled.par_chunks_mut(per_task * c).zip(at_max.par_chunks_mut(per_task * c)).zip(x.par_chunks(per_task * group * c)).for_each(
-        |((p, a), xs)| k_pool(xs, group, p, a, &mean, &scale, beta),
+        |((p, a), xs)| k_pool(xs, group, p, a, mean, &scale, beta),
     );
-    [pooled, at_max, mean, var]
+    [pooled, at_max]
 }
 
 /// The pooled backward on host slices: the gradients of `x`, `gamma` and `beta`.
@@ -394,6 +543,22 @@ impl BatchNormReluBackend for Flex {
         assert!(group > 0 && m % group == 0, "batch_norm_relu_max: {m} rows in groups of {group}");
         let [pooled, at_max, mean, var] = max_forward_host(&values(&x), c, group, &values(&gamma), &values(&beta), epsilon);
         (flex_tensor(pooled, [m / group, c]), flex_tensor(at_max, [m / group, c]), flex_vector(mean), flex_vector(var))
+    }
+
+    fn batch_norm_relu_max_given(
+        x: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        group: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (m, c) = dims2(&x, "batch_norm_relu_max's input");
+        assert!(group > 0 && m % group == 0, "batch_norm_relu_max: {m} rows in groups of {group}");
+        let params = [values(&mean), values(&var), values(&gamma), values(&beta)];
+        let [pooled, at_max] = max_forward_given(&values(&x), c, group, params.each_ref().map(|t| t.as_ref()), epsilon);
+        (flex_tensor(pooled, [m / group, c]), flex_tensor(at_max, [m / group, c]))
     }
 }
 
@@ -494,6 +659,32 @@ impl<B: BatchNormReluBackend + BatchNormReluBackward, C: CheckpointStrategy> Bat
         let inner = <Self as AutodiffBackend>::from_inner;
         (out, inner(at_max), inner(mean), inner(var))
     }
+
+    fn batch_norm_relu_max_given(
+        x: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        group: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (xp, xn) = x.into_parts();
+        let (gp, gn) = gamma.into_parts();
+        let (bp, bn) = beta.into_parts();
+        // the statistics are the op's state, not its parents: the backward differentiates
+        // through them as functions of x
+        let (mean, var) = (mean.into_parts().0, var.into_parts().0);
+        let (pooled, at_max) = B::batch_norm_relu_max_given(xp.clone(), mean.clone(), var.clone(), gp.clone(), bp.clone(), epsilon, group);
+        let out = match BatchNormReluMaxOp.prepare::<C>([xn, gn, bn]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let state = Pooled { x: xp, gamma: gp, beta: bp, pooled: pooled.clone(), at_max: at_max.clone(), mean, var, epsilon, group };
+                prep.finish(state, pooled)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(pooled),
+        };
+        (out, <Self as AutodiffBackend>::from_inner(at_max))
+    }
 }
 
 #[derive(Debug)]
@@ -519,6 +710,14 @@ impl<B: BatchNormReluBackend + BatchNormReluBackward> Backward<B, 3> for BatchNo
 pub fn batch_norm_relu_max_train(x: Tensor<2>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f32, group: usize) -> (Tensor<2>, Tensor<1>, Tensor<1>) {
     let (pooled, _, mean, var) = Dispatch::batch_norm_relu_max_train(x.into_dispatch(), gamma.into_dispatch(), beta.into_dispatch(), epsilon, group);
     (Tensor::from_dispatch(pooled), Tensor::<1>::from_dispatch(mean).detach(), Tensor::<1>::from_dispatch(var).detach())
+}
+
+/// [`batch_norm_relu_max_train`] on a map whose statistics its producer computed (`mean`,
+/// `var`: exactly the batch statistics of `x`'s rows). Only where [`supported`].
+pub fn batch_norm_relu_max_given(x: Tensor<2>, mean: Tensor<1>, var: Tensor<1>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f32, group: usize) -> Tensor<2> {
+    let d = |t: Tensor<1>| t.into_dispatch();
+    let (pooled, _) = Dispatch::batch_norm_relu_max_given(x.into_dispatch(), d(mean), d(var), d(gamma), d(beta), epsilon, group);
+    Tensor::from_dispatch(pooled)
 }
 
 /// Whether [`batch_norm_relu_train`] runs natively on `device` (flex, with or without autodiff).
@@ -667,6 +866,18 @@ mod tests {
         });
         assert!((0.5..1.0).contains(&positive.get()), "share of positive pooled outputs {}", positive.get());
         let reference = case.run(|bn, x| max_pool_groups(relu(batch_norm_rows(bn, padded(x))), group));
+        // the same op with the statistics from its producer (here `batch_statistics`), as the
+        // fused MLPs call it: output and gradients (it leaves the running statistics to its
+        // caller)
+        let given = case.run(|bn, x| {
+            let map = crate::normalized_conv::Normalized::of(padded(x));
+            super::batch_norm_relu_max_given(map.y, map.mean, map.var, bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, group)
+        });
+        let names = ["output", "input gradient", "gamma gradient", "beta gradient"];
+        for ((name, a), b) in names.iter().zip(given).zip(reference.clone()).take(4) {
+            let e = max_rel(a, b);
+            assert!(e <= 1e-4, "given statistics, {name}: relative difference {e:e}");
+        }
         assert_close(fused, reference, [1e-5, 1e-4, 1e-4, 1e-5, 1e-6, 1e-4]);
     }
 }

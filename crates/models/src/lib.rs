@@ -10,7 +10,7 @@
 //!   tensor's values on the host), [`fold`] (BatchNorm folding), [`layers`] (the `nn.Sequential`
 //!   entry), [`weights`] (checked loading of safetensors with the checkpoint's names),
 //!   [`cpu_engine`], [`device`]; the localizer's fused CPU ops [`batch_norm_relu`],
-//!   [`pointwise`], [`grouped_conv`].
+//!   [`pointwise`], [`grouped_conv`], [`normalized_conv`].
 
 pub mod batch_norm_relu;
 pub mod cpu_engine;
@@ -23,6 +23,7 @@ pub mod frustum_pointnet;
 pub mod grouped_conv;
 pub mod layers;
 pub mod point_kernels;
+pub mod normalized_conv;
 pub mod pointwise;
 pub mod pointpillars;
 mod simd;

@@ -83,9 +83,7 @@ fn column_sums(g: &[f32], c: usize) -> Vec<f32> {
         .par_chunks((ROWS_PER_TASK * c).max(1))
         .map(|part| {
             let mut s = vec![0f64; c];
-            for row in part.chunks_exact(c) {
-                s.iter_mut().zip(row).for_each(|(a, &v)| *a += v as f64);
-            }
+            crate::simd::k_column_sums(part, &mut s);
             s
         })
         .collect();

@@ -3,9 +3,9 @@
 //! rounding is the same in both versions.
 
 macro_rules! kernel {
-    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+    ($(#[$doc:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
         $(#[$doc])*
-        fn $name($($arg: $ty),*) {
+        $vis fn $name($($arg: $ty),*) {
             #[inline(always)]
             fn body($($arg: $ty),*) $body
             #[cfg(target_arch = "x86_64")]
@@ -24,3 +24,27 @@ macro_rules! kernel {
 }
 
 pub(crate) use kernel;
+
+kernel! {
+    /// Adds the rows of `g` (`[rows, a.len()]`) to `a`: a bias gradient's sums, in f32 over runs
+    /// of [`crate::batch_norm_relu::F32_RUN`] rows, f64 beyond.
+    pub(crate) fn k_column_sums(g: &[f32], a: &mut [f64]) {
+        let c = a.len();
+        if c == 0 {
+            return;
+        }
+        let mut run_sum = vec![0f32; c];
+        for run in g.chunks(crate::batch_norm_relu::F32_RUN * c) {
+            run_sum.fill(0.0);
+            for row in run.chunks_exact(c) {
+                let row = &row[..c];
+                for j in 0..c {
+                    run_sum[j] += row[j];
+                }
+            }
+            for j in 0..c {
+                a[j] += run_sum[j] as f64;
+            }
+        }
+    }
+}

@@ -88,7 +88,7 @@ pub fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
 /// ([`crate::batch_norm_relu`]) computes it with its own backward; elsewhere the composition.
 pub fn batch_norm_relu_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
     let device = x.device();
-    if !(device.is_autodiff() && bn.training.is_enabled() && crate::batch_norm_relu::supported(&device)) {
+    if !fused_training(bn, &device) {
         return relu(batch_norm_rows(bn, x));
     }
     let [m, c] = x.dims();
@@ -216,6 +216,11 @@ pub fn max_pool_groups(y: Tensor<2>, ns: usize) -> Tensor<2> {
 /// last BatchNorm + ReLU and the max are one operation ([`crate::batch_norm_relu`]), which never
 /// writes the full rectified map.
 fn finish_mlp_pool(layers: &[ConvBn2d], pre: Vec<Tensor<2>>, ns: usize) -> Vec<Tensor<2>> {
+    if let ([y], Some(first)) = (pre.as_slice(), layers.first()) {
+        if fused_training(&first.bn, &y.device()) {
+            return vec![fused_mlp_pool(layers, y.clone(), ns)];
+        }
+    }
     let mut xs = pre;
     for (i, l) in layers.iter().enumerate() {
         if i > 0 {
@@ -229,11 +234,41 @@ fn finish_mlp_pool(layers: &[ConvBn2d], pre: Vec<Tensor<2>>, ns: usize) -> Vec<T
     xs.into_iter().map(|y| max_pool_groups(y, ns)).collect()
 }
 
+/// Whether `bn` normalises with batch statistics through the CPU backend's fused ops: training
+/// (an autodiff device, the module in training mode) on flex.
+fn fused_training(bn: &BatchNorm, device: &Device) -> bool {
+    device.is_autodiff() && bn.training.is_enabled() && crate::batch_norm_relu::supported(device)
+}
+
+/// [`finish_mlp_pool`] in training on the CPU backend: each inner BatchNorm + ReLU with the
+/// conv after it is one op ([`crate::normalized_conv`]) that never writes the rectified map and
+/// hands the next BatchNorm its statistics; the last BatchNorm + ReLU with the max-pool
+/// ([`crate::batch_norm_relu::batch_norm_relu_max_given`]).
+fn fused_mlp_pool(layers: &[ConvBn2d], pre: Tensor<2>, ns: usize) -> Tensor<2> {
+    let mut map = crate::normalized_conv::Normalized::of(pre);
+    for pair in layers.windows(2) {
+        let (bn, conv) = (&pair[0].bn, &pair[1].conv);
+        let [o, i, _, _] = conv.weight.dims();
+        let w = conv.weight.val().reshape([o, i]);
+        // a bias of zeros where there is none: a constant, so it gets no gradient
+        let b = conv.bias.as_ref().map(|b| b.val()).unwrap_or_else(|| Tensor::zeros([o], &w.device()));
+        let next = map.linear(bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, w, b);
+        let [m, c] = map.y.dims();
+        update_running_stats(bn, map.mean, map.var, m, c);
+        map = next;
+    }
+    let bn = &layers.last().expect("an MLP with layers").bn;
+    let [m, c] = map.y.dims();
+    let pooled = crate::batch_norm_relu::batch_norm_relu_max_given(map.y, map.mean.clone(), map.var.clone(), bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, ns);
+    update_running_stats(bn, map.mean, map.var, m, c);
+    pooled
+}
+
 /// `max_pool_groups(batch_norm_relu_rows(bn, x), ns)`. In training on the CPU backend, one
 /// fused operation ([`crate::batch_norm_relu`]) that never writes the rectified map.
 pub fn batch_norm_relu_max_rows(bn: &BatchNorm, x: Tensor<2>, ns: usize) -> Tensor<2> {
     let device = x.device();
-    if !(device.is_autodiff() && bn.training.is_enabled() && crate::batch_norm_relu::supported(&device)) {
+    if !fused_training(bn, &device) {
         return max_pool_groups(batch_norm_relu_rows(bn, x), ns);
     }
     let [m, c] = x.dims();

@@ -1,0 +1,540 @@
+//! A 1x1 convolution whose input is the train-mode BatchNorm + ReLU of the previous conv's
+//! output, as ONE operation on Burn's CPU backend, forward and backward, with the batch
+//! statistics of its own output: the inner layers of the localizer's set-abstraction MLPs in
+//! training, `conv -> BN -> ReLU -> conv -> ...`.
+//!
+//! Why: with BatchNorm + ReLU and the conv as two ops, the rectified map is written, read by
+//! the product, kept for the weight gradient and read again there, and the product's output is
+//! read once more for its statistics; backward, the input gradient of the conv is written and
+//! read twice by BatchNorm's two passes. These maps are the step's largest (0.5M rows x 96 and
+//! x 128 at the release's batch 32), and the passes over them ran at memory speed, about a
+//! quarter of a step. Here the work goes by blocks of rows small enough to stay in a core's
+//! cache: forward, each block is rectified into a scratch buffer, multiplied, and its output's
+//! moments taken while it is still in cache (the next op gets the statistics with the map);
+//! backward, each block is rectified again for the weight gradient, the conv's input gradient
+//! is written once and BatchNorm's sums taken on it in cache, and one pass then turns it into
+//! the gradient of the map before the BatchNorm.
+//!
+//! The statistics given with the input must be exactly its batch statistics: the backward
+//! differentiates through them as functions of the input (the full BatchNorm gradient). They
+//! come from the op that wrote the map: this op, or [`batch_statistics`] for a map from
+//! elsewhere. Products go through [`crate::cpu_engine::matmul`] (`gemm`), one block on one
+//! thread; the work is cut into a fixed number of tasks summed in order, so results do not
+//! depend on the thread count.
+//!
+//! A Burn backend extension on flex and on autodiff-over-flex, like [`crate::pointwise`];
+//! other devices keep the composition in [`crate::frustum_pointnet::network`].
+
+use crate::batch_norm_relu::{k_input_grad_in_place, k_output, k_output_and_grad_sums, scales, statistics, InputGrad, Moments};
+use crate::cpu_engine::{matmul, View};
+use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
+use crate::simd::k_column_sums;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::Autodiff;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{backend_extension, AutodiffBackend, Backend, Dispatch, Flex};
+use burn::tensor::Tensor;
+use gemm::Parallelism;
+use rayon::prelude::*;
+use std::mem::MaybeUninit;
+
+/// Values per map of one block (its input or its output): 256 KiB, so that a block's input,
+/// rectified input and output fit a core's L2 cache together.
+const BLOCK_VALUES: usize = 64 * 1024;
+/// The work is cut into this many tasks (fewer for small maps): partial sums per task, merged
+/// in task order.
+const TASKS: usize = 16;
+
+/// Rows per block and rows per task (a whole number of blocks) of a map of `rows` rows.
+fn partition(rows: usize, cin: usize, cout: usize) -> (usize, usize) {
+    let block = (BLOCK_VALUES / cin.max(cout).max(1)).clamp(16, 4096);
+    let task = rows.div_ceil(TASKS).next_multiple_of(block).max(block);
+    (block, task)
+}
+
+/// `block` zero-filled, returned initialised.
+fn zeroed(block: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+    // SAFETY: all-zero bytes are the f32 0.0, written over the whole block; MaybeUninit<f32>
+    // has f32's layout
+    unsafe {
+        std::ptr::write_bytes(block.as_mut_ptr(), 0, block.len());
+        std::slice::from_raw_parts_mut(block.as_mut_ptr().cast::<f32>(), block.len())
+    }
+}
+
+/// `block` set to `value` row by row (`value` one row), returned initialised.
+fn filled<'a>(block: &'a mut [MaybeUninit<f32>], value: &[f32]) -> &'a mut [f32] {
+    let c = value.len();
+    assert!(c > 0 && block.len() % c == 0, "a block of whole rows");
+    for row in block.chunks_exact_mut(c) {
+        row.iter_mut().zip(value).for_each(|(d, &v)| {
+            d.write(v);
+        });
+    }
+    // SAFETY: every element was written above (whole rows of c); MaybeUninit<f32> has f32's
+    // layout
+    unsafe { std::slice::from_raw_parts_mut(block.as_mut_ptr().cast::<f32>(), block.len()) }
+}
+
+/// The BatchNorm of the op's input: its batch statistics and parameters.
+#[derive(Clone, Copy)]
+pub struct Norm<'a> {
+    pub mean: &'a [f32],
+    pub var: &'a [f32],
+    pub gamma: &'a [f32],
+    pub beta: &'a [f32],
+    pub epsilon: f32,
+}
+
+#[backend_extension(Flex, Autodiff)]
+pub trait NormalizedConvBackend: Backend {
+    /// The batch's mean and biased variance over the rows of `x` `[rows, channels]` (no
+    /// gradient: they are given to [`NormalizedConvBackend::normalized_linear_train`], which
+    /// differentiates through them).
+    fn batch_statistics(x: FloatTensor<Self>) -> (FloatTensor<Self>, FloatTensor<Self>);
+
+    /// `relu(gamma * (y - mean) / sqrt(var + eps) + beta) W^T + b` over the rows of `y`
+    /// `[rows, in]` (`mean`, `var`: `y`'s batch statistics), `w` `[out, in]`, `b` `[out]`;
+    /// returns the output `[rows, out]` and its batch mean and biased variance.
+    #[allow(clippy::too_many_arguments)]
+    fn normalized_linear_train(
+        y: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
+
+/// Which of the op's inputs need a gradient.
+#[derive(Debug, Clone, Copy)]
+pub struct Wanted {
+    pub y: bool,
+    pub gamma: bool,
+    pub beta: bool,
+    pub w: bool,
+    pub b: bool,
+}
+
+/// The gradients of `y`, `gamma`, `beta`, `w` and `b`, each where wanted.
+pub type Grads<T> = [Option<T>; 5];
+
+/// What the backward keeps: the input, its BatchNorm, the weight.
+#[derive(Debug, Clone)]
+pub struct State<B: Backend> {
+    pub y: B::FloatTensorPrimitive,
+    pub mean: B::FloatTensorPrimitive,
+    pub var: B::FloatTensorPrimitive,
+    pub gamma: B::FloatTensorPrimitive,
+    pub beta: B::FloatTensorPrimitive,
+    pub epsilon: f32,
+    pub w: B::FloatTensorPrimitive,
+}
+
+/// The backward on the inner backend.
+pub trait NormalizedConvBackward: Backend {
+    fn normalized_linear_backward(state: State<Self>, g: FloatTensor<Self>, wanted: Wanted) -> Grads<FloatTensor<Self>>;
+}
+
+/// The forward on host slices: the output `[rows, cout]`, its mean and biased variance.
+pub fn forward_host(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], b: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let cout = b.len();
+    let rows = y.len() / cin;
+    let scale = scales(norm.gamma, norm.var, norm.epsilon);
+    let (block, task) = partition(rows, cin, cout);
+    let mut out: Vec<f32> = Vec::with_capacity(rows * cout);
+    let moments: Vec<Moments> = out.spare_capacity_mut()[..rows * cout]
+        .par_chunks_mut(task * cout)
+        .zip(y.par_chunks(task * cin))
+        .map_init(
+            || vec![0f32; block * cin],
+            |z, (o, yt)| {
+                let mut m = Moments::new(cout);
+                for (ob, yb) in o.chunks_mut(block * cout).zip(yt.chunks(block * cin)) {
+                    let n = yb.len() / cin;
+                    let z = &mut z[..n * cin];
+                    k_output(yb, z, norm.mean, &scale, norm.beta);
+                    let ob = filled(ob, b);
+                    // W^T (in x out): element (i, o) at o * in + i
+                    matmul((n, cout, cin), ob, View::rows(0, cout), true, z, View::rows(0, cin), w, View { off: 0, rs: 1, cs: cin }, Parallelism::None);
+                    m.add(ob);
+                }
+                m
+            },
+        )
+        .collect();
+    // SAFETY: the tasks above wrote every element of the first rows * cout (each block filled
+    // with the bias rows, then accumulated onto)
+    unsafe { out.set_len(rows * cout) };
+    let (mean, var) = Moments::merge(cout, moments);
+    (out, mean, var)
+}
+
+/// What one backward task sums.
+struct Partial {
+    /// The weight gradient `[out, in]`.
+    dw: Vec<f32>,
+    /// The bias gradient (f64).
+    db: Vec<f64>,
+    /// BatchNorm's sums: the gradient through the ReLU, and times `y - mean` (f64).
+    sum_g: Vec<f64>,
+    sum_gx: Vec<f64>,
+}
+
+/// The backward on host slices: the gradients of `y`, `gamma`, `beta`, `w` and `b`, each
+/// where wanted.
+pub fn backward_host(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], g: &[f32], cout: usize, wanted: Wanted) -> Grads<Vec<f32>> {
+    let rows = y.len() / cin;
+    let scale = scales(norm.gamma, norm.var, norm.epsilon);
+    let (block, task) = partition(rows, cin, cout);
+    // the gradient of the conv's input is needed for every BatchNorm gradient
+    let through = wanted.y || wanted.gamma || wanted.beta;
+    let mut dy: Vec<f32> = Vec::with_capacity(if through { rows * cin } else { 0 });
+    let forward: [&[f32]; 3] = [norm.mean, &scale, norm.beta];
+    let run = |z: &mut Vec<f32>, yt: &[f32], gt: &[f32], mut dyt: Option<&mut [MaybeUninit<f32>]>| {
+        let mut p = Partial {
+            dw: vec![0f32; if wanted.w { cout * cin } else { 0 }],
+            db: vec![0f64; if wanted.b { cout } else { 0 }],
+            sum_g: vec![0f64; cin],
+            sum_gx: vec![0f64; cin],
+        };
+        for (k, (yb, gb)) in yt.chunks(block * cin).zip(gt.chunks(block * cout)).enumerate() {
+            let n = yb.len() / cin;
+            let z = &mut z[..n * cin];
+            // the conv's input gradient first, then one pass over the block's input while it is
+            // in cache: BatchNorm's sums on that gradient and the rectified input for the
+            // weight's product (two separate passes read the input from memory twice)
+            match dyt.as_deref_mut() {
+                Some(dyt) => {
+                    let at = k * block * cin;
+                    let d = zeroed(&mut dyt[at..at + n * cin]);
+                    matmul((n, cin, cout), d, View::rows(0, cin), false, gb, View::rows(0, cout), w, View::rows(0, cin), Parallelism::None);
+                    k_output_and_grad_sums(yb, d, &forward, z, [&mut p.sum_g, &mut p.sum_gx]);
+                }
+                None => k_output(yb, z, norm.mean, &scale, norm.beta),
+            }
+            if wanted.w {
+                // g^T (out x n): element (o, r) at r * out + o
+                matmul((cout, cin, n), &mut p.dw, View::rows(0, cin), true, gb, View { off: 0, rs: 1, cs: cout }, z, View::rows(0, cin), Parallelism::None);
+            }
+            if wanted.b {
+                k_column_sums(gb, &mut p.db);
+            }
+        }
+        p
+    };
+    let parts: Vec<Partial> = if through {
+        dy.spare_capacity_mut()[..rows * cin]
+            .par_chunks_mut(task * cin)
+            .zip(y.par_chunks(task * cin).zip(g.par_chunks(task * cout)))
+            .map_init(|| vec![0f32; block * cin], |z, (dyt, (yt, gt))| run(z, yt, gt, Some(dyt)))
+            .collect()
+    } else {
+        y.par_chunks(task * cin).zip(g.par_chunks(task * cout)).map_init(|| vec![0f32; block * cin], |z, (yt, gt)| run(z, yt, gt, None)).collect()
+    };
+    if through {
+        // SAFETY: the tasks above wrote every element of the first rows * cin (each block
+        // zero-filled, then the product written over it)
+        unsafe { dy.set_len(rows * cin) };
+    }
+    let mut parts = parts.into_iter();
+    let mut total = parts.next().expect("at least one task");
+    for p in parts {
+        total.dw.iter_mut().zip(&p.dw).for_each(|(s, v)| *s += v);
+        total.db.iter_mut().zip(&p.db).for_each(|(s, v)| *s += v);
+        total.sum_g.iter_mut().zip(&p.sum_g).for_each(|(s, v)| *s += v);
+        total.sum_gx.iter_mut().zip(&p.sum_gx).for_each(|(s, v)| *s += v);
+    }
+    let k = InputGrad::new(&total.sum_g, &total.sum_gx, rows, norm.gamma, norm.var, norm.epsilon);
+    let dy = (through && wanted.y).then(|| {
+        let factors: [&[f32]; 6] = [norm.mean, &scale, norm.beta, &k.k_scale, &k.k_mean, &k.k_proj];
+        let chunk = task * cin;
+        dy.par_chunks_mut(chunk).zip(y.par_chunks(chunk)).for_each(|(d, ys)| k_input_grad_in_place(ys, d, &factors));
+        dy
+    });
+    [
+        dy,
+        wanted.gamma.then_some(k.gamma_grad),
+        wanted.beta.then_some(k.beta_grad),
+        wanted.w.then_some(total.dw),
+        wanted.b.then(|| total.db.into_iter().map(|v| v as f32).collect()),
+    ]
+}
+
+impl NormalizedConvBackend for Flex {
+    fn batch_statistics(x: FloatTensor<Self>) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (_, c) = dims2(&x, "batch_statistics' input");
+        let (mean, var) = statistics(&values(&x), c);
+        (flex_vector(mean), flex_vector(var))
+    }
+
+    fn normalized_linear_train(
+        y: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (rows, cin) = dims2(&y, "normalized_linear's input");
+        let (cout, win) = dims2(&w, "normalized_linear's weight");
+        assert_eq!(cin, win, "normalized_linear: the input has {cin} channels, the weight takes {win}");
+        let p = [values(&mean), values(&var), values(&gamma), values(&beta), values(&b)];
+        let [mean, var, gamma, beta, b] = p.each_ref().map(|t| t.as_ref());
+        assert!([mean, var, gamma, beta].iter().all(|v| v.len() == cin) && b.len() == cout, "normalized_linear: parameter sizes");
+        let (out, m, v) = forward_host(&values(&y), cin, Norm { mean, var, gamma, beta, epsilon }, &values(&w), b);
+        (flex_tensor(out, [rows, cout]), flex_vector(m), flex_vector(v))
+    }
+}
+
+impl NormalizedConvBackward for Flex {
+    fn normalized_linear_backward(s: State<Self>, g: FloatTensor<Self>, wanted: Wanted) -> Grads<FloatTensor<Self>> {
+        let (rows, cin) = dims2(&s.y, "normalized_linear's input");
+        let (cout, _) = dims2(&s.w, "normalized_linear's weight");
+        let p = [values(&s.mean), values(&s.var), values(&s.gamma), values(&s.beta)];
+        let [mean, var, gamma, beta] = p.each_ref().map(|t| t.as_ref());
+        let norm = Norm { mean, var, gamma, beta, epsilon: s.epsilon };
+        let [dy, dgamma, dbeta, dw, db] = backward_host(&values(&s.y), cin, norm, &values(&s.w), &values(&g), cout, wanted);
+        [dy.map(|v| flex_tensor(v, [rows, cin])), dgamma.map(flex_vector), dbeta.map(flex_vector), dw.map(|v| flex_tensor(v, [cout, cin])), db.map(flex_vector)]
+    }
+}
+
+#[derive(Debug)]
+struct NormalizedLinearOp;
+
+impl<B: NormalizedConvBackend + NormalizedConvBackward> Backward<B, 5> for NormalizedLinearOp {
+    type State = State<B>;
+
+    fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let [y, gamma, beta, w, b] = ops.parents.each_ref().map(Option::is_some);
+        let out = B::normalized_linear_backward(ops.state, grad, Wanted { y, gamma, beta, w, b });
+        for (node, g) in ops.parents.into_iter().zip(out) {
+            if let (Some(node), Some(g)) = (node, g) {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
+impl<B: NormalizedConvBackend + NormalizedConvBackward, C: CheckpointStrategy> NormalizedConvBackend for Autodiff<B, C> {
+    fn batch_statistics(x: FloatTensor<Self>) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (mean, var) = B::batch_statistics(x.into_parts().0);
+        let inner = <Self as AutodiffBackend>::from_inner;
+        (inner(mean), inner(var))
+    }
+
+    fn normalized_linear_train(
+        y: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (yp, yn) = y.into_parts();
+        let (gp, gn) = gamma.into_parts();
+        let (bp, bn) = beta.into_parts();
+        let (wp, wn) = w.into_parts();
+        let (cp, cn) = b.into_parts();
+        // the statistics are state, not parents: the backward differentiates through them as
+        // functions of y
+        let (mean, var) = (mean.into_parts().0, var.into_parts().0);
+        let (out, m, v) = B::normalized_linear_train(yp.clone(), mean.clone(), var.clone(), gp.clone(), bp.clone(), epsilon, wp.clone(), cp);
+        let out = match NormalizedLinearOp.prepare::<C>([yn, gn, bn, wn, cn]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(State { y: yp, mean, var, gamma: gp, beta: bp, epsilon, w: wp }, out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        };
+        let inner = <Self as AutodiffBackend>::from_inner;
+        (out, inner(m), inner(v))
+    }
+}
+
+/// A conv's output in training with its batch statistics (mean and biased variance over the
+/// rows, detached), as the next BatchNorm needs them.
+#[derive(Debug, Clone)]
+pub struct Normalized {
+    pub y: Tensor<2>,
+    pub mean: Tensor<1>,
+    pub var: Tensor<1>,
+}
+
+impl Normalized {
+    /// `y` with its statistics, computed here (a pass over `y`). Only where
+    /// [`crate::batch_norm_relu::supported`].
+    pub fn of(y: Tensor<2>) -> Self {
+        let (mean, var) = Dispatch::batch_statistics(y.clone().into_dispatch());
+        Normalized { y, mean: Tensor::<1>::from_dispatch(mean).detach(), var: Tensor::<1>::from_dispatch(var).detach() }
+    }
+
+    /// `relu(batch_norm(self)) W^T + b` with BatchNorm's `gamma`, `beta`, `epsilon`
+    /// (`w` `[out, in]`, `b` `[out]`), and the output's statistics. Only where
+    /// [`crate::batch_norm_relu::supported`].
+    pub fn linear(&self, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f32, w: Tensor<2>, b: Tensor<1>) -> Normalized {
+        let d = |t: Tensor<1>| t.into_dispatch();
+        let (y, mean, var) = Dispatch::normalized_linear_train(
+            self.y.clone().into_dispatch(),
+            d(self.mean.clone()),
+            d(self.var.clone()),
+            d(gamma),
+            d(beta),
+            epsilon,
+            w.into_dispatch(),
+            d(b),
+        );
+        Normalized { y: Tensor::from_dispatch(y), mean: Tensor::<1>::from_dispatch(mean).detach(), var: Tensor::<1>::from_dispatch(var).detach() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Normalized;
+    use crate::flex_host::max_rel;
+    use crate::frustum_pointnet::network::batch_norm_rows;
+    use burn::module::Module;
+    use burn::tensor::activation::relu;
+    use burn::tensor::{Device, Tensor, TensorData};
+
+    /// Fixed pseudo-random values in [lo, hi) (not Burn's shared generator: tests beside each
+    /// other would draw from it in any order).
+    fn values(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        (0..n)
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                lo + (hi - lo) * ((state >> 40) as f32 / (1u64 << 24) as f32)
+            })
+            .collect()
+    }
+
+    /// Two layers, `y -> relu(BN(y)) W1^T + b1 -> relu(BN(.)) W2^T + b2`, the fused ops against
+    /// Burn's composition through autodiff on flex: the outputs, the statistics and every
+    /// gradient. The rows are no whole number of blocks or tasks, about half the rectified
+    /// values are clipped, and one case has no bias gradient (a constant bias).
+    #[test]
+    fn normalized_linear_equals_the_composition_forward_and_backward() {
+        assert!(crate::batch_norm_relu::supported(&Device::flex().autodiff()));
+        let dev = Device::flex().autodiff();
+        let (rows, c0, c1, c2) = (9_123, 24, 40, 9);
+        let eps = 1e-5f32;
+        let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &dev);
+        let t2 = |v: Vec<f32>, s: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v, s), &dev);
+        for b_tracked in [true, false] {
+            let y = t2(values(rows * c0, 1, -2.0, 3.0), [rows, c0]).require_grad();
+            let gamma0 = t1(values(c0, 2, 0.5, 1.5)).require_grad();
+            let beta0 = t1(values(c0, 3, -0.3, 0.3)).require_grad();
+            let w1 = t2(values(c1 * c0, 4, -0.5, 0.5), [c1, c0]).require_grad();
+            let b1 = t1(values(c1, 5, -0.2, 0.2));
+            let b1 = if b_tracked { b1.require_grad() } else { b1 };
+            let gamma1 = t1(values(c1, 6, 0.5, 1.5)).require_grad();
+            let beta1 = t1(values(c1, 7, -0.3, 0.3)).require_grad();
+            let w2 = t2(values(c2 * c1, 8, -0.5, 0.5), [c2, c1]).require_grad();
+            let b2 = t1(values(c2, 9, -0.2, 0.2)).require_grad();
+            let g = t2(values(rows * c2, 10, -1.0, 1.0), [rows, c2]);
+
+            let first = Normalized::of(y.clone());
+            let second = first.linear(gamma0.clone(), beta0.clone(), eps, w1.clone(), b1.clone());
+            let ours = second.linear(gamma1.clone(), beta1.clone(), eps, w2.clone(), b2.clone());
+
+            // the composition, with Burn's BatchNorm modules' math (batch statistics)
+            let bn_relu = |x: Tensor<2>, gamma: &Tensor<1>, beta: &Tensor<1>| {
+                let mut bn = burn::nn::BatchNormConfig::new(gamma.dims()[0]).with_epsilon(eps as f64).init(&dev).train();
+                bn.gamma = bn.gamma.map(|_| gamma.clone());
+                bn.beta = bn.beta.map(|_| beta.clone());
+                relu(batch_norm_rows(&bn, x))
+            };
+            let linear = |x: Tensor<2>, w: &Tensor<2>, b: &Tensor<1>| x.matmul(w.clone().transpose()) + b.clone().unsqueeze_dim::<2>(0);
+            let mid = linear(bn_relu(y.clone(), &gamma0, &beta0), &w1, &b1);
+            let theirs = linear(bn_relu(mid.clone(), &gamma1, &beta1), &w2, &b2);
+
+            let row = |t: Tensor<1>| t.unsqueeze_dim::<2>(0);
+            // every comparison is made and printed before any fails
+            let mut report: Vec<(String, f32, f32)> = Vec::new();
+            let mut check = |name: &str, e: f32, tol: f32| report.push((name.to_string(), e, tol));
+            check("first output", max_rel(second.y.clone().inner(), mid.clone().inner()), 1e-5);
+            check("second output", max_rel(ours.y.clone().inner(), theirs.clone().inner()), 1e-5);
+            let (m, v) = (mid.clone().inner().mean_dim(0), mid.clone().inner().var_bias(0));
+            // against Burn's f32 mean over the rows (the f64 test below holds ours to 1e-6)
+            check("the output's mean", max_rel(row(second.mean.clone().inner()), m), 1e-5);
+            check("the output's variance", max_rel(row(second.var.clone().inner()), v), 1e-5);
+            let clipped: f32 = bn_relu(mid.clone(), &gamma1, &beta1).inner().equal_elem(0.0).float().mean().into_scalar();
+            assert!((0.3..0.7).contains(&clipped), "share of clipped values {clipped}");
+
+            let ga = (ours.y * g.clone()).sum().backward();
+            let gb = (theirs * g).sum().backward();
+            for (name, t, tol) in [("input gradient", &y, 1e-4), ("first weight gradient", &w1, 1e-4), ("second weight gradient", &w2, 1e-5)] {
+                check(name, max_rel(t.grad(&ga).unwrap(), t.grad(&gb).unwrap()), tol);
+            }
+            let vectors = [("gamma 0 gradient", &gamma0, 1e-4), ("beta 0 gradient", &beta0, 1e-4), ("gamma 1 gradient", &gamma1, 1e-4), ("beta 1 gradient", &beta1, 1e-5), ("second bias gradient", &b2, 1e-5)];
+            for (name, t, tol) in vectors {
+                check(name, max_rel(row(t.grad(&ga).unwrap()), row(t.grad(&gb).unwrap())), tol);
+            }
+            // a bias before a BatchNorm has no effect, so its gradient is zero up to rounding on
+            // both sides: compared on the scale of the next beta's gradient
+            match b_tracked {
+                true => {
+                    let diff: f32 = (b1.grad(&ga).unwrap() - b1.grad(&gb).unwrap()).abs().max().into_scalar();
+                    let scale: f32 = beta1.grad(&gb).unwrap().abs().max().into_scalar();
+                    check("first bias gradient (on beta 1's scale)", diff / scale, 1e-5);
+                }
+                false => assert!(b1.grad(&ga).is_none(), "a constant bias got a gradient"),
+            }
+            for (name, e, tol) in &report {
+                eprintln!("{name}: relative difference {e:e} (tolerance {tol:e})");
+            }
+            let failed: Vec<&String> = report.iter().filter(|(_, e, tol)| !(e <= tol)).map(|(n, _, _)| n).collect();
+            assert!(failed.is_empty(), "beyond tolerance: {failed:?}");
+        }
+    }
+
+    /// The forward on a map whose mean is far from zero against an f64 evaluation: the moments
+    /// must not cancel. (Burn's composition, with f32 statistics, is itself about 1e-5 off here.)
+    #[test]
+    fn moments_of_a_map_far_from_zero_are_exact() {
+        let dev = Device::flex().autodiff();
+        let (rows, cin, cout) = (9_123, 24, 40);
+        let eps = 1e-5f32;
+        let (y, gamma, beta) = (values(rows * cin, 11, 45.0, 55.0), values(cin, 12, 0.5, 1.5), values(cin, 13, -0.3, 0.3));
+        let (w, b) = (values(cout * cin, 14, -0.5, 0.5), values(cout, 15, 1.0, 2.0));
+        let t1 = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &dev);
+        let input = Normalized::of(Tensor::<2>::from_data(TensorData::new(y.clone(), [rows, cin]), &dev));
+        let out = input.linear(t1(&gamma), t1(&beta), eps, Tensor::<2>::from_data(TensorData::new(w.clone(), [cout, cin]), &dev), t1(&b));
+        let host = |t: Tensor<1>| t.inner().into_data().convert::<f32>().into_vec::<f32>().unwrap();
+        let (ours, ours_mean, ours_var) = (out.y.inner().into_data().convert::<f32>().into_vec::<f32>().unwrap(), host(out.mean), host(out.var));
+
+        let moments = |v: &[f64], c: usize| -> (Vec<f64>, Vec<f64>) {
+            let n = (v.len() / c) as f64;
+            let mean: Vec<f64> = (0..c).map(|j| v.iter().skip(j).step_by(c).sum::<f64>() / n).collect();
+            let var = (0..c).map(|j| v.iter().skip(j).step_by(c).map(|x| (x - mean[j]).powi(2)).sum::<f64>() / n).collect();
+            (mean, var)
+        };
+        let y64: Vec<f64> = y.iter().map(|&v| v as f64).collect();
+        let (mean, var) = moments(&y64, cin);
+        let mut reference = vec![0f64; rows * cout];
+        for r in 0..rows {
+            let z: Vec<f64> = (0..cin).map(|j| ((y64[r * cin + j] - mean[j]) / (var[j] + eps as f64).sqrt() * gamma[j] as f64 + beta[j] as f64).max(0.0)).collect();
+            for o in 0..cout {
+                reference[r * cout + o] = b[o] as f64 + (0..cin).map(|j| z[j] * w[o * cin + j] as f64).sum::<f64>();
+            }
+        }
+        let (out_mean, out_var) = moments(&reference, cout);
+        let rel = |a: &[f32], b: &[f64]| {
+            let scale = b.iter().fold(0f64, |m, v| m.max(v.abs()));
+            a.iter().zip(b).fold(0f64, |m, (&x, &r)| m.max((x as f64 - r).abs())) / scale
+        };
+        let errors = [("output", rel(&ours, &reference)), ("output mean", rel(&ours_mean, &out_mean)), ("output variance", rel(&ours_var, &out_var))];
+        for (name, e) in errors {
+            assert!(e <= 1e-6, "{name}: relative difference {e:e} from f64");
+        }
+    }
+}
