@@ -509,8 +509,8 @@ mod tests {
         let t1 = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &dev);
         let input = Normalized::of(Tensor::<2>::from_data(TensorData::new(y.clone(), [rows, cin]), &dev));
         let out = input.linear(t1(&gamma), t1(&beta), eps, Tensor::<2>::from_data(TensorData::new(w.clone(), [cout, cin]), &dev), t1(&b));
-        let host = |t: Tensor<1>| t.inner().into_data().convert::<f32>().into_vec::<f32>().unwrap();
-        let (ours, ours_mean, ours_var) = (out.y.inner().into_data().convert::<f32>().into_vec::<f32>().unwrap(), host(out.mean), host(out.var));
+        let host = |t: Tensor<1>| t.inner().into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let (ours, ours_mean, ours_var) = (out.y.inner().into_data().convert::<f32>().try_into_vec::<f32>().unwrap(), host(out.mean), host(out.var));
 
         let moments = |v: &[f64], c: usize| -> (Vec<f64>, Vec<f64>) {
             let n = (v.len() / c) as f64;
