@@ -32,6 +32,7 @@ use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
 use burn::tensor::{Device, Tensor};
 use crate::simd::kernel;
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// Rows per task of the parallel passes.
 pub(crate) const ROWS_PER_TASK: usize = 4096;
@@ -223,7 +224,7 @@ kernel! {
 
 kernel! {
     /// `dx = k_scale * (g' - k_mean - (x - mean) * k_proj)`, row by row.
-    fn k_input_grad(x: &[f32], g: &[f32], dx: &mut [f32], bn: &[&[f32]; 6]) {
+    fn k_input_grad(x: &[f32], g: &[f32], dx: &mut [MaybeUninit<f32>], bn: &[&[f32]; 6]) {
         let [mean, scale, beta, k_scale, k_mean, k_proj] = *bn;
         let c = mean.len();
         let [scale, beta, k_scale, k_mean, k_proj] = [scale, beta, k_scale, k_mean, k_proj].map(|v| &v[..c]);
@@ -231,7 +232,7 @@ kernel! {
             let (xr, gr, dr) = (&xr[..c], &gr[..c], &mut dr[..c]);
             for j in 0..c {
                 let gi = if (xr[j] - mean[j]) * scale[j] + beta[j] > 0.0 { gr[j] } else { 0.0 };
-                dr[j] = k_scale[j] * (gi - k_mean[j] - (xr[j] - mean[j]) * k_proj[j]);
+                dr[j].write(k_scale[j] * (gi - k_mean[j] - (xr[j] - mean[j]) * k_proj[j]));
             }
         }
     }
@@ -303,10 +304,13 @@ pub fn backward_host(
     let forward: [&[f32]; 3] = [mean, &scale, beta];
     let (sum_g, sum_gx) = channel_sums(x.len(), c, |r, a, b| k_grad_sums(&x[r.clone()], &g[r], &forward, a, b));
     let k = InputGrad::new(&sum_g, &sum_gx, m, gamma, var, epsilon);
-    let mut dx = vec![0f32; x.len()];
+    let mut dx: Vec<f32> = Vec::with_capacity(x.len());
     let chunk = ROWS_PER_TASK * c;
     let factors: [&[f32]; 6] = [mean, &scale, beta, &k.k_scale, &k.k_mean, &k.k_proj];
-    dx.par_chunks_mut(chunk).zip(x.par_chunks(chunk).zip(g.par_chunks(chunk))).for_each(|(out, (xs, gs))| k_input_grad(xs, gs, out, &factors));
+    let out = &mut dx.spare_capacity_mut()[..x.len()];
+    out.par_chunks_mut(chunk).zip(x.par_chunks(chunk).zip(g.par_chunks(chunk))).for_each(|(out, (xs, gs))| k_input_grad(xs, gs, out, &factors));
+    // SAFETY: k_input_grad wrote every element (whole rows of c)
+    unsafe { dx.set_len(x.len()) };
     (dx, k.gamma_grad, k.beta_grad)
 }
 
@@ -362,7 +366,7 @@ kernel! {
         group: usize,
         pooled: &[f32],
         g: &[f32],
-        dx: &mut [f32],
+        dx: &mut [MaybeUninit<f32>],
         bn: &[&[f32]; 6],
         open: &mut [f32],
     ) {
@@ -383,7 +387,7 @@ kernel! {
                     let hit = y == pr[j];
                     let gi = if hit { open[j] } else { 0.0 };
                     open[j] = if hit { 0.0 } else { open[j] };
-                    dr[j] = k_scale[j] * (gi - k_mean[j] - (xr[j] - mean[j]) * k_proj[j]);
+                    dr[j].write(k_scale[j] * (gi - k_mean[j] - (xr[j] - mean[j]) * k_proj[j]));
                 }
             }
         }
@@ -511,12 +515,16 @@ pub fn max_backward_host(x: &[f32], c: usize, group: usize, [gamma, beta, pooled
     let (sum_g, sum_gx) = channel_sums(pooled.len(), c, |r, a, b| k_pooled_grad_sums(&at_max[r.clone()], &pooled[r.clone()], &g[r], mean, a, b));
     let k = InputGrad::new(&sum_g, &sum_gx, m, gamma, var, epsilon);
     let scale = scales(gamma, var, epsilon);
-    let mut dx = vec![0f32; x.len()];
+    // written in place of a zero-filled map (a pass less over the last and widest maps)
+    let mut dx: Vec<f32> = Vec::with_capacity(x.len());
     let per_task = ROWS_PER_TASK.div_ceil(group).max(1);
     let factors: [&[f32]; 6] = [mean, &scale, beta, &k.k_scale, &k.k_mean, &k.k_proj];
-    dx.par_chunks_mut(per_task * group * c).zip(x.par_chunks(per_task * group * c)).zip(pooled.par_chunks(per_task * c).zip(g.par_chunks(per_task * c))).for_each(
+    dx.spare_capacity_mut()[..x.len()].par_chunks_mut(per_task * group * c).zip(x.par_chunks(per_task * group * c)).zip(pooled.par_chunks(per_task * c).zip(g.par_chunks(per_task * c))).for_each(
         |((out, xs), (ps, gs))| k_pooled_input_grad(xs, group, ps, gs, out, &factors, &mut vec![0f32; c]),
     );
+    // SAFETY: k_pooled_input_grad wrote every element (x holds whole groups of rows, checked
+    // by the op, and each task a whole number of groups)
+    unsafe { dx.set_len(x.len()) };
     [dx, k.gamma_grad, k.beta_grad]
 }
 
