@@ -18,7 +18,9 @@
 //! [`crate::pointwise`]; other devices keep the composition in
 //! [`crate::frustum_pointnet::network`].
 
+use crate::batch_norm_relu::Moments;
 use crate::cpu_engine::{matmul, View};
+use crate::normalized_conv::Normalized;
 use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
 use crate::simd::kernel;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -27,7 +29,7 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::autodiff::Autodiff;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{backend_extension, Backend, Dispatch, Flex};
+use burn::backend::{backend_extension, AutodiffBackend, Backend, Dispatch, Flex};
 use burn::tensor::Tensor;
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -50,7 +52,9 @@ pub struct Groups {
 #[backend_extension(Flex, Autodiff)]
 pub trait GroupedConvBackend: Backend {
     /// `xyz` `[points, 3]`, `centres` `[rows / per_centre, 3]`, `feats` `[points, F]`, `w`
-    /// `[C, 3 + F]`, `b` `[C]`; `[rows, C]`.
+    /// `[C, 3 + F]`, `b` `[C]`; the output `[rows, C]` and its batch mean and biased variance
+    /// over the rows (taken while each task's rows are in cache, for the BatchNorm after it;
+    /// no gradient flows through them).
     fn grouped_conv(
         xyz: FloatTensor<Self>,
         centres: FloatTensor<Self>,
@@ -58,7 +62,7 @@ pub trait GroupedConvBackend: Backend {
         w: FloatTensor<Self>,
         b: FloatTensor<Self>,
         groups: Groups,
-    ) -> FloatTensor<Self>;
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
 
 /// Which of the op's inputs need a gradient.
@@ -128,22 +132,33 @@ kernel! {
     }
 }
 
-/// The forward on host slices.
+/// The forward on host slices: the output, its mean and biased variance.
 #[allow(clippy::too_many_arguments)]
-pub fn forward_host(xyz: &[f32], centres: &[f32], feats: &[f32], w: &[f32], b: &[f32], groups: &Groups, d: Dims) -> Vec<f32> {
+pub fn forward_host(xyz: &[f32], centres: &[f32], feats: &[f32], w: &[f32], b: &[f32], groups: &Groups, d: Dims) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let rows = groups.rows.len();
     let p = feature_products(feats, w, d);
     let wx = coordinate_columns(w, d);
     // written in place of a zero-filled map: a pass less over the largest maps
     let mut y: Vec<f32> = Vec::with_capacity(rows * d.c);
     let task = ROWS_PER_TASK.div_ceil(groups.per_centre) * groups.per_centre;
-    y.spare_capacity_mut()[..rows * d.c].par_chunks_mut(task * d.c).enumerate().for_each(|(t, out)| {
-        k_rows(out, t * task, &groups.rows, groups.per_centre, &p, xyz, centres, &wx, b)
-    });
+    let moments: Vec<Moments> = y.spare_capacity_mut()[..rows * d.c]
+        .par_chunks_mut(task * d.c)
+        .enumerate()
+        .map(|(t, out)| {
+            k_rows(out, t * task, &groups.rows, groups.per_centre, &p, xyz, centres, &wx, b);
+            // SAFETY: k_rows wrote every element of `out` (whole rows of C); MaybeUninit<f32>
+            // has f32's layout
+            let out = unsafe { std::slice::from_raw_parts(out.as_ptr().cast::<f32>(), out.len()) };
+            let mut m = Moments::new(d.c);
+            m.add(out);
+            m
+        })
+        .collect();
     // SAFETY: k_rows wrote every element of the first rows * C (whole rows of C, each chunk a
     // whole number of rows)
     unsafe { y.set_len(rows * d.c) };
-    y
+    let (mean, var) = Moments::merge(d.c, moments);
+    (y, mean, var)
 }
 
 /// What one scatter task accumulates.
@@ -278,12 +293,19 @@ fn dims(xyz: &FloatTensor<Flex>, feats: &FloatTensor<Flex>, w: &FloatTensor<Flex
 }
 
 impl GroupedConvBackend for Flex {
-    fn grouped_conv(xyz: FloatTensor<Self>, centres: FloatTensor<Self>, feats: FloatTensor<Self>, w: FloatTensor<Self>, b: FloatTensor<Self>, groups: Groups) -> FloatTensor<Self> {
+    fn grouped_conv(
+        xyz: FloatTensor<Self>,
+        centres: FloatTensor<Self>,
+        feats: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        groups: Groups,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let d = dims(&xyz, &feats, &w, &groups);
         let (m, _) = dims2(&centres, "grouped_conv's centres");
         assert_eq!(m * groups.per_centre, groups.rows.len(), "grouped_conv: centres and rows");
-        let y = forward_host(&values(&xyz), &values(&centres), &values(&feats), &values(&w), &values(&b), &groups, d);
-        flex_tensor(y, [groups.rows.len(), d.c])
+        let (y, mean, var) = forward_host(&values(&xyz), &values(&centres), &values(&feats), &values(&w), &values(&b), &groups, d);
+        (flex_tensor(y, [groups.rows.len(), d.c]), flex_vector(mean), flex_vector(var))
     }
 }
 
@@ -332,25 +354,36 @@ impl<B: GroupedConvBackend + GroupedConvBackward> Backward<B, 5> for GroupedConv
 }
 
 impl<B: GroupedConvBackend + GroupedConvBackward, C: CheckpointStrategy> GroupedConvBackend for Autodiff<B, C> {
-    fn grouped_conv(xyz: FloatTensor<Self>, centres: FloatTensor<Self>, feats: FloatTensor<Self>, w: FloatTensor<Self>, b: FloatTensor<Self>, groups: Groups) -> FloatTensor<Self> {
+    fn grouped_conv(
+        xyz: FloatTensor<Self>,
+        centres: FloatTensor<Self>,
+        feats: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        groups: Groups,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let (xp, xn) = xyz.into_parts();
         let (cp, cn) = centres.into_parts();
         let (fp, fnode) = feats.into_parts();
         let (wp, wn) = w.into_parts();
         let (bp, bn) = b.into_parts();
-        let y = B::grouped_conv(xp.clone(), cp.clone(), fp.clone(), wp.clone(), bp, groups.clone());
-        match GroupedConvOp.prepare::<C>([xn, cn, fnode, wn, bn]).compute_bound().stateful() {
+        let (y, mean, var) = B::grouped_conv(xp.clone(), cp.clone(), fp.clone(), wp.clone(), bp, groups.clone());
+        let y = match GroupedConvOp.prepare::<C>([xn, cn, fnode, wn, bn]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => prep.finish((xp, cp, fp, wp, groups), y),
             OpsKind::UnTracked(prep) => prep.finish(y),
-        }
+        };
+        let inner = <Self as AutodiffBackend>::from_inner;
+        (y, inner(mean), inner(var))
     }
 }
 
 /// The grouping and first conv of a PointNet++ MLP (see the module doc) over `xyz` `[points, 3]`
 /// and `feats` `[points, F]`; `centres` `[rows / per_centre, 3]`, `w` `[C, 3 + F]`, `b` `[C]`.
+/// The output comes with its batch statistics (detached), as the BatchNorm after it takes them.
 /// Only where [`crate::batch_norm_relu::supported`] (flex, with or without autodiff).
-pub fn grouped_conv(xyz: Tensor<2>, centres: Tensor<2>, feats: Tensor<2>, w: Tensor<2>, b: Tensor<1>, groups: Groups) -> Tensor<2> {
-    Tensor::from_dispatch(Dispatch::grouped_conv(xyz.into_dispatch(), centres.into_dispatch(), feats.into_dispatch(), w.into_dispatch(), b.into_dispatch(), groups))
+pub fn grouped_conv(xyz: Tensor<2>, centres: Tensor<2>, feats: Tensor<2>, w: Tensor<2>, b: Tensor<1>, groups: Groups) -> Normalized {
+    let (y, mean, var) = Dispatch::grouped_conv(xyz.into_dispatch(), centres.into_dispatch(), feats.into_dispatch(), w.into_dispatch(), b.into_dispatch(), groups);
+    Normalized { y: Tensor::from_dispatch(y), mean: Tensor::<1>::from_dispatch(mean).detach(), var: Tensor::<1>::from_dispatch(var).detach() }
 }
 
 #[cfg(test)]
@@ -388,7 +421,8 @@ mod tests {
             let b = Tensor::<1>::from_data(TensorData::new(testdata::uniform(c, 5), [c]), &dev).require_grad();
             let g = t2(testdata::uniform(centres_n * per * c, 6), [centres_n * per, c]);
             let groups = Groups { rows: Arc::new(rows.clone()), per_centre: per };
-            let ours = grouped_conv(xyz.clone(), centres.clone(), feats.clone(), w.clone(), b.clone(), groups);
+            let map = grouped_conv(xyz.clone(), centres.clone(), feats.clone(), w.clone(), b.clone(), groups);
+            let ours = map.y;
 
             let idx = Tensor::<1, Int>::from_data(TensorData::new(rows.iter().map(|&r| r as i64).collect::<Vec<_>>(), [rows.len()]), &dev);
             let gathered = xyz.clone().select(0, idx.clone()).reshape([centres_n, per, 3]);
@@ -396,10 +430,13 @@ mod tests {
             let x = Tensor::cat(vec![diff, feats.clone().select(0, idx)], 1);
             let theirs = x.matmul(w.clone().transpose()) + b.clone().unsqueeze_dim::<2>(0);
             assert!(max_rel(ours.clone().inner(), theirs.clone().inner()) <= 1e-5, "output");
+            let row = |t: Tensor<1>| t.unsqueeze_dim::<2>(0);
+            let (mean, var) = (theirs.clone().inner().mean_dim(0), theirs.clone().inner().var_bias(0));
+            assert!(max_rel(row(map.mean.inner()), mean) <= 1e-5, "the output's mean");
+            assert!(max_rel(row(map.var.inner()), var) <= 1e-5, "the output's variance");
 
             let ga = (ours * g.clone()).sum().backward();
             let gb = (theirs * g).sum().backward();
-            let row = |t: Tensor<1>| t.unsqueeze_dim::<2>(0);
             assert!(max_rel(w.grad(&ga).unwrap(), w.grad(&gb).unwrap()) <= 1e-5, "weight gradient");
             assert!(max_rel(row(b.grad(&ga).unwrap()), row(b.grad(&gb).unwrap())) <= 1e-5, "bias gradient");
             assert!(max_rel(feats.grad(&ga).unwrap(), feats.grad(&gb).unwrap()) <= 1e-5, "feature gradient");

@@ -22,6 +22,7 @@ use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, Linear, Linea
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use super::sampler::{host_rows, Sampler, Xyz};
+use crate::normalized_conv::Normalized;
 
 /// mmcv's `ConvModule` with a 1x1 `Conv2d` (the SA and FP MLPs): conv, BN, ReLU.
 #[derive(Module, Debug)]
@@ -132,9 +133,9 @@ impl ConvBn2d {
         pointwise(x, w, self.conv.bias.as_ref().map(|b| b.val()))
     }
 
-    /// The 1x1 conv of a grouped map, from the points it groups (the CPU backend only, see
-    /// [`crate::grouped_conv`]).
-    fn grouped_conv_only(&self, xyz: Tensor<2>, centres: Tensor<2>, feats: Tensor<2>, groups: crate::grouped_conv::Groups) -> Tensor<2> {
+    /// The 1x1 conv of a grouped map, from the points it groups, with its batch statistics (the
+    /// CPU backend only, see [`crate::grouped_conv`]).
+    fn grouped_conv_only(&self, xyz: Tensor<2>, centres: Tensor<2>, feats: Tensor<2>, groups: crate::grouped_conv::Groups) -> Normalized {
         let [o, i, _, _] = self.conv.weight.dims();
         let w = self.conv.weight.val().reshape([o, i]);
         // a bias of zeros where there is none: a constant, so it gets no gradient
@@ -209,19 +210,18 @@ pub fn max_pool_groups(y: Tensor<2>, ns: usize) -> Tensor<2> {
     y.reshape([r / ns, ns, c]).max_dim(1).reshape([r / ns, c])
 }
 
-/// A grouped map's MLP after its first layer's conv (`pre`: that conv's output, in row chunks
-/// of one map), then the max over each group of `ns` rows, per chunk. Several chunks are a
-/// training map too large for one GPU buffer: they share its statistics
-/// ([`batch_norm_relu_chunks`]). Training on the CPU backend takes the map in one chunk, and its
-/// last BatchNorm + ReLU and the max are one operation ([`crate::batch_norm_relu`]), which never
-/// writes the full rectified map.
-fn finish_mlp_pool(layers: &[ConvBn2d], pre: Vec<Tensor<2>>, ns: usize) -> Vec<Tensor<2>> {
-    if let ([y], Some(first)) = (pre.as_slice(), layers.first()) {
-        if fused_training(&first.bn, &y.device()) {
-            return vec![fused_mlp_pool(layers, y.clone(), ns)];
-        }
-    }
-    let mut xs = pre;
+/// A grouped map's MLP after its first layer's conv (`pre`: that conv's output), then the max
+/// over each group of `ns` rows, per chunk. Several chunks are a training map too large for one
+/// GPU buffer: they share its statistics ([`batch_norm_relu_chunks`]). Training on the CPU
+/// backend takes the map whole and runs [`fused_mlp_pool`].
+fn finish_mlp_pool(layers: &[ConvBn2d], pre: FirstConv, ns: usize) -> Vec<Tensor<2>> {
+    let fused = |y: &Tensor<2>| layers.first().is_some_and(|l| fused_training(&l.bn, &y.device()));
+    let mut xs = match pre {
+        FirstConv::Whole(map) if fused(&map.y) => return vec![fused_mlp_pool(layers, map, ns)],
+        FirstConv::Whole(map) => vec![map.y],
+        FirstConv::Chunks(mut c) if c.len() == 1 && fused(&c[0]) => return vec![fused_mlp_pool(layers, Normalized::of(c.remove(0)), ns)],
+        FirstConv::Chunks(c) => c,
+    };
     for (i, l) in layers.iter().enumerate() {
         if i > 0 {
             xs = xs.into_iter().map(|x| l.conv_only(x)).collect();
@@ -234,6 +234,32 @@ fn finish_mlp_pool(layers: &[ConvBn2d], pre: Vec<Tensor<2>>, ns: usize) -> Vec<T
     xs.into_iter().map(|y| max_pool_groups(y, ns)).collect()
 }
 
+/// A grouped map's first conv output: in row chunks of one map (see [`GROUP_BYTES`]), or whole
+/// with its batch statistics where the grouped conv computed them (the CPU backend).
+enum FirstConv {
+    Chunks(Vec<Tensor<2>>),
+    Whole(Normalized),
+}
+
+impl FirstConv {
+    /// The outputs of consecutive chunks of frustums as one map's chunks (one whole map stays
+    /// whole).
+    fn merge(mut parts: Vec<FirstConv>) -> FirstConv {
+        if parts.len() == 1 {
+            return parts.pop().expect("one part");
+        }
+        FirstConv::Chunks(
+            parts
+                .into_iter()
+                .flat_map(|p| match p {
+                    FirstConv::Chunks(c) => c,
+                    FirstConv::Whole(map) => vec![map.y],
+                })
+                .collect(),
+        )
+    }
+}
+
 /// Whether `bn` normalises with batch statistics through the CPU backend's fused ops: training
 /// (an autodiff device, the module in training mode) on flex.
 fn fused_training(bn: &BatchNorm, device: &Device) -> bool {
@@ -244,8 +270,7 @@ fn fused_training(bn: &BatchNorm, device: &Device) -> bool {
 /// conv after it is one op ([`crate::normalized_conv`]) that never writes the rectified map and
 /// hands the next BatchNorm its statistics; the last BatchNorm + ReLU with the max-pool
 /// ([`crate::batch_norm_relu::batch_norm_relu_max_given`]).
-fn fused_mlp_pool(layers: &[ConvBn2d], pre: Tensor<2>, ns: usize) -> Tensor<2> {
-    let mut map = crate::normalized_conv::Normalized::of(pre);
+fn fused_mlp_pool(layers: &[ConvBn2d], mut map: Normalized, ns: usize) -> Tensor<2> {
     for pair in layers.windows(2) {
         let (bn, conv) = (&pair[0].bn, &pair[1].conv);
         let [o, i, _, _] = conv.weight.dims();
@@ -392,7 +417,7 @@ impl PointSa {
             };
             let layers = &self.mlps[0];
             let first = layers.first().ok_or_else(|| Error::Config("a set-abstraction MLP without layers".into()))?;
-            let y = finish_mlp_pool(layers, vec![first.conv_only(x)], n).pop().expect("one chunk");
+            let y = finish_mlp_pool(layers, FirstConv::Chunks(vec![first.conv_only(x)]), n).pop().expect("one chunk");
             return Ok(Level { n: 1, xyz: None, feats: Some(y), fps: None });
         };
         let picks = ops.furthest_point_sample(xyz, batch, n, np)?;
@@ -419,30 +444,30 @@ impl PointSa {
                 _ => None,
             };
             // the first layer's conv of chunk b0's grouped map
-            let first_conv = |b0: usize| -> Tensor<2> {
+            let first_conv = |b0: usize| -> FirstConv {
                 let nb = chunk.min(batch - b0);
                 let centres = new_xyz_t.clone().narrow(0, b0 * np, nb * np);
                 if let (Some(all), Some(f)) = (&host_idx, &input.feats) {
                     let rows = all[b0 * np * ns..(b0 + nb) * np * ns].iter().map(|&r| (r as usize - b0 * n) as u32).collect();
                     let groups = crate::grouped_conv::Groups { rows: std::sync::Arc::new(rows), per_centre: ns };
                     let points = |t: &Tensor<2>| t.clone().narrow(0, b0 * n, nb * n);
-                    return first.grouped_conv_only(points(xyz_t), centres, points(f), groups);
+                    return FirstConv::Whole(first.grouped_conv_only(points(xyz_t), centres, points(f), groups));
                 }
                 let gather = idx.clone().narrow(0, b0 * np * ns, nb * np * ns);
                 // QueryAndGroup: xyz relative to the centre, then the features
                 let grouped = xyz_t.clone().select(0, gather.clone()).reshape([nb * np, ns, 3]);
                 let diff = (grouped - centres.reshape([nb * np, 1, 3])).reshape([nb * np * ns, 3]);
-                first.conv_only(match &input.feats {
+                FirstConv::Chunks(vec![first.conv_only(match &input.feats {
                     Some(f) => Tensor::cat(vec![diff, f.clone().select(0, gather)], 1),
                     None => diff,
-                })
+                })])
             };
             let starts = (0..batch).step_by(chunk);
             let mut pooled: Vec<Tensor<2>> = if training {
-                finish_mlp_pool(layers, starts.map(first_conv).collect(), ns)
+                finish_mlp_pool(layers, FirstConv::merge(starts.map(first_conv).collect()), ns)
             } else {
                 // one chunk's grouped map at a time
-                starts.flat_map(|b0| finish_mlp_pool(layers, vec![first_conv(b0)], ns)).collect()
+                starts.flat_map(|b0| finish_mlp_pool(layers, first_conv(b0), ns)).collect()
             };
             outs.push(if pooled.len() == 1 { pooled.pop().expect("one chunk") } else { Tensor::cat(pooled, 0) });
         }
