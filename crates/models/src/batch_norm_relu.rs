@@ -255,7 +255,7 @@ kernel! {
 }
 
 /// Per-channel f64 sums in parallel tasks of rows: `task(rows_of_x_offset, a, b)`.
-fn channel_sums<F>(len: usize, c: usize, task: F) -> (Vec<f64>, Vec<f64>)
+pub(crate) fn channel_sums<F>(len: usize, c: usize, task: F) -> (Vec<f64>, Vec<f64>)
 where
     F: Fn(std::ops::Range<usize>, &mut [f64], &mut [f64]) + Sync,
 {
@@ -344,7 +344,7 @@ kernel! {
 kernel! {
     /// Adds the pooled gradient through the ReLU, `g' = g where pooled > 0`, and
     /// `g' * (at_max - mean)` to `a` and `b` (f64).
-    fn k_pooled_grad_sums(at_max: &[f32], pooled: &[f32], g: &[f32], mean: &[f32], a: &mut [f64], b: &mut [f64]) {
+    pub(crate) fn k_pooled_grad_sums(at_max: &[f32], pooled: &[f32], g: &[f32], mean: &[f32], a: &mut [f64], b: &mut [f64]) {
         let c = mean.len();
         for ((xr, pr), gr) in at_max.chunks_exact(c).zip(pooled.chunks_exact(c)).zip(g.chunks_exact(c)) {
             for j in 0..c {
@@ -361,7 +361,7 @@ kernel! {
     /// * k_proj)`, where `g'` is the group's pooled gradient on the first row whose output equals
     /// the positive pooled value, and zero elsewhere (the max's gradient, as PyTorch's).
     #[allow(clippy::too_many_arguments)]
-    fn k_pooled_input_grad(
+    pub(crate) fn k_pooled_input_grad(
         x: &[f32],
         group: usize,
         pooled: &[f32],

@@ -25,7 +25,10 @@
 //! A Burn backend extension on flex and on autodiff-over-flex, like [`crate::pointwise`];
 //! other devices keep the composition in [`crate::frustum_pointnet::network`].
 
-use crate::batch_norm_relu::{k_input_grad_in_place, k_output, k_output_and_grad_sums, scales, statistics, InputGrad, Moments};
+use crate::batch_norm_relu::{
+    channel_sums, k_input_grad_in_place, k_output, k_output_and_grad_sums, k_pooled_grad_sums, k_pooled_input_grad, max_forward_given, scales, statistics,
+    InputGrad, Moments,
+};
 use crate::cpu_engine::{matmul, View};
 use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
 use crate::simd::k_column_sums;
@@ -48,11 +51,60 @@ const BLOCK_VALUES: usize = 64 * 1024;
 /// in task order.
 const TASKS: usize = 16;
 
-/// Rows per block and rows per task (a whole number of blocks) of a map of `rows` rows.
-fn partition(rows: usize, cin: usize, cout: usize) -> (usize, usize) {
-    let block = (BLOCK_VALUES / cin.max(cout).max(1)).clamp(16, 4096);
+/// Rows per block (a whole number of groups of `group` rows) and rows per task (a whole number
+/// of blocks) of a map of `rows` rows.
+fn partition(rows: usize, cin: usize, cout: usize, group: usize) -> (usize, usize) {
+    let block = (BLOCK_VALUES / cin.max(cout).max(1)).clamp(16, 4096).next_multiple_of(group.max(1));
     let task = rows.div_ceil(TASKS).next_multiple_of(block).max(block);
     (block, task)
+}
+
+/// The gradient of the op's output, as the backward reads it block by block.
+#[derive(Clone, Copy)]
+pub enum OutputGrad<'a> {
+    /// The gradient itself, `[rows, out]`.
+    Given(&'a [f32]),
+    /// The output was BatchNorm + ReLU + the max over groups
+    /// ([`NormalizedConvBackend::normalized_linear_max_train`]): each block's gradient is made
+    /// from the pooled one where the block is in cache, never written as a map.
+    Pooled(PooledGrad<'a>),
+}
+
+/// See [`OutputGrad::Pooled`].
+#[derive(Clone, Copy)]
+pub struct PooledGrad<'a> {
+    /// The op's output (before its BatchNorm), `[rows, out]`.
+    pub y: &'a [f32],
+    pub group: usize,
+    /// The pooled output and its gradient, `[rows / group, out]`.
+    pub pooled: &'a [f32],
+    pub g: &'a [f32],
+    /// That BatchNorm's mean, scale and beta, then its backward's factors (`InputGrad`).
+    pub factors: [&'a [f32]; 6],
+}
+
+impl OutputGrad<'_> {
+    fn group(&self) -> usize {
+        match self {
+            OutputGrad::Given(_) => 1,
+            OutputGrad::Pooled(p) => p.group,
+        }
+    }
+
+    /// The gradient of output rows `r0..r0 + n` (`cout` wide); a pooled one is made in `scratch`.
+    fn rows<'s>(&'s self, r0: usize, n: usize, cout: usize, scratch: &'s mut [MaybeUninit<f32>], open: &mut [f32]) -> &'s [f32] {
+        match self {
+            OutputGrad::Given(g) => &g[r0 * cout..(r0 + n) * cout],
+            OutputGrad::Pooled(p) => {
+                let (q0, q1) = (r0 / p.group * cout, (r0 + n) / p.group * cout);
+                let out = &mut scratch[..n * cout];
+                k_pooled_input_grad(&p.y[r0 * cout..(r0 + n) * cout], p.group, &p.pooled[q0..q1], &p.g[q0..q1], out, &p.factors, open);
+                // SAFETY: k_pooled_input_grad wrote every element (n is a whole number of
+                // groups); MaybeUninit<f32> has f32's layout
+                unsafe { std::slice::from_raw_parts(out.as_ptr().cast::<f32>(), out.len()) }
+            }
+        }
+    }
 }
 
 /// `block` zero-filled, returned initialised.
@@ -110,6 +162,26 @@ pub trait NormalizedConvBackend: Backend {
         w: FloatTensor<Self>,
         b: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
+    /// [`NormalizedConvBackend::normalized_linear_train`] followed by its output's train-mode
+    /// BatchNorm (`gamma2`, `beta2`) + ReLU and the max over each group of `group` rows (a
+    /// set-abstraction MLP's last layer): the pooled `[rows / group, out]`, the input at each
+    /// maximum (its first row), the conv's output, and its batch mean and biased variance.
+    /// The backward makes the conv's output gradient block by block from the pooled one.
+    #[allow(clippy::too_many_arguments)]
+    fn normalized_linear_max_train(
+        y: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        gamma2: FloatTensor<Self>,
+        beta2: FloatTensor<Self>,
+        group: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
 
 /// Which of the op's inputs need a gradient.
@@ -137,9 +209,28 @@ pub struct State<B: Backend> {
     pub w: B::FloatTensorPrimitive,
 }
 
+/// What the pooled op's backward keeps besides [`State`]: the conv's output and its
+/// BatchNorm, the pooled output and the input at its maxima.
+#[derive(Debug, Clone)]
+pub struct PooledState<B: Backend> {
+    pub conv: State<B>,
+    pub out: B::FloatTensorPrimitive,
+    pub mean2: B::FloatTensorPrimitive,
+    pub var2: B::FloatTensorPrimitive,
+    pub gamma2: B::FloatTensorPrimitive,
+    pub beta2: B::FloatTensorPrimitive,
+    pub pooled: B::FloatTensorPrimitive,
+    pub at_max: B::FloatTensorPrimitive,
+    pub group: usize,
+}
+
 /// The backward on the inner backend.
 pub trait NormalizedConvBackward: Backend {
     fn normalized_linear_backward(state: State<Self>, g: FloatTensor<Self>, wanted: Wanted) -> Grads<FloatTensor<Self>>;
+
+    /// The pooled op's gradients: those of [`NormalizedConvBackward::normalized_linear_backward`],
+    /// then `gamma2`'s and `beta2`'s (always).
+    fn normalized_linear_max_backward(state: PooledState<Self>, g: FloatTensor<Self>, wanted: Wanted) -> [Option<FloatTensor<Self>>; 7];
 }
 
 /// The forward on host slices: the output `[rows, cout]`, its mean and biased variance.
@@ -147,7 +238,7 @@ pub fn forward_host(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], b: &[f32])
     let cout = b.len();
     let rows = y.len() / cin;
     let scale = scales(norm.gamma, norm.var, norm.epsilon);
-    let (block, task) = partition(rows, cin, cout);
+    let (block, task) = partition(rows, cin, cout, 1);
     let mut out: Vec<f32> = Vec::with_capacity(rows * cout);
     let moments: Vec<Moments> = out.spare_capacity_mut()[..rows * cout]
         .par_chunks_mut(task * cout)
@@ -188,24 +279,30 @@ struct Partial {
 }
 
 /// The backward on host slices: the gradients of `y`, `gamma`, `beta`, `w` and `b`, each
-/// where wanted.
-pub fn backward_host(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], g: &[f32], cout: usize, wanted: Wanted) -> Grads<Vec<f32>> {
+/// where wanted, from the output's gradient `g`.
+pub fn backward_host(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], g: OutputGrad<'_>, cout: usize, wanted: Wanted) -> Grads<Vec<f32>> {
     let rows = y.len() / cin;
     let scale = scales(norm.gamma, norm.var, norm.epsilon);
-    let (block, task) = partition(rows, cin, cout);
+    let (block, task) = partition(rows, cin, cout, g.group());
     // the gradient of the conv's input is needed for every BatchNorm gradient
     let through = wanted.y || wanted.gamma || wanted.beta;
     let mut dy: Vec<f32> = Vec::with_capacity(if through { rows * cin } else { 0 });
     let forward: [&[f32]; 3] = [norm.mean, &scale, norm.beta];
-    let run = |z: &mut Vec<f32>, yt: &[f32], gt: &[f32], mut dyt: Option<&mut [MaybeUninit<f32>]>| {
+    // per thread: the rectified block, a pooled gradient's block, its open gradients
+    let scratch = || (vec![0f32; block * cin], vec![MaybeUninit::<f32>::uninit(); block * cout], vec![0f32; cout]);
+    type Scratch = (Vec<f32>, Vec<MaybeUninit<f32>>, Vec<f32>);
+    let run = |(z, gs, open): &mut Scratch, t: usize, mut dyt: Option<&mut [MaybeUninit<f32>]>| {
         let mut p = Partial {
             dw: vec![0f32; if wanted.w { cout * cin } else { 0 }],
             db: vec![0f64; if wanted.b { cout } else { 0 }],
             sum_g: vec![0f64; cin],
             sum_gx: vec![0f64; cin],
         };
-        for (k, (yb, gb)) in yt.chunks(block * cin).zip(gt.chunks(block * cout)).enumerate() {
+        let first = t * task;
+        let yt = &y[first * cin..((first + task).min(rows)) * cin];
+        for (k, yb) in yt.chunks(block * cin).enumerate() {
             let n = yb.len() / cin;
+            let gb = g.rows(first + k * block, n, cout, gs, open);
             let z = &mut z[..n * cin];
             // the conv's input gradient first, then one pass over the block's input while it is
             // in cache: BatchNorm's sums on that gradient and the rectified input for the
@@ -230,13 +327,9 @@ pub fn backward_host(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], g: &[f32]
         p
     };
     let parts: Vec<Partial> = if through {
-        dy.spare_capacity_mut()[..rows * cin]
-            .par_chunks_mut(task * cin)
-            .zip(y.par_chunks(task * cin).zip(g.par_chunks(task * cout)))
-            .map_init(|| vec![0f32; block * cin], |z, (dyt, (yt, gt))| run(z, yt, gt, Some(dyt)))
-            .collect()
+        dy.spare_capacity_mut()[..rows * cin].par_chunks_mut(task * cin).enumerate().map_init(scratch, |s, (t, dyt)| run(s, t, Some(dyt))).collect()
     } else {
-        y.par_chunks(task * cin).zip(g.par_chunks(task * cout)).map_init(|| vec![0f32; block * cin], |z, (yt, gt)| run(z, yt, gt, None)).collect()
+        (0..rows.div_ceil(task)).into_par_iter().map_init(scratch, |s, t| run(s, t, None)).collect()
     };
     if through {
         // SAFETY: the tasks above wrote every element of the first rows * cin (each block
@@ -293,6 +386,28 @@ impl NormalizedConvBackend for Flex {
         let (out, m, v) = forward_host(&values(&y), cin, Norm { mean, var, gamma, beta, epsilon }, &values(&w), b);
         (flex_tensor(out, [rows, cout]), flex_vector(m), flex_vector(v))
     }
+
+    fn normalized_linear_max_train(
+        y: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        gamma2: FloatTensor<Self>,
+        beta2: FloatTensor<Self>,
+        group: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (rows, _) = dims2(&y, "normalized_linear_max's input");
+        let (cout, _) = dims2(&w, "normalized_linear_max's weight");
+        assert!(group > 0 && rows % group == 0, "normalized_linear_max: {rows} rows in groups of {group}");
+        let (out, m, v) = Self::normalized_linear_train(y, mean, var, gamma, beta, epsilon, w, b);
+        let p = [values(&m), values(&v), values(&gamma2), values(&beta2)];
+        let [pooled, at_max] = max_forward_given(&values(&out), cout, group, p.each_ref().map(|t| t.as_ref()), epsilon);
+        (flex_tensor(pooled, [rows / group, cout]), flex_tensor(at_max, [rows / group, cout]), out, m, v)
+    }
 }
 
 impl NormalizedConvBackward for Flex {
@@ -302,8 +417,52 @@ impl NormalizedConvBackward for Flex {
         let p = [values(&s.mean), values(&s.var), values(&s.gamma), values(&s.beta)];
         let [mean, var, gamma, beta] = p.each_ref().map(|t| t.as_ref());
         let norm = Norm { mean, var, gamma, beta, epsilon: s.epsilon };
-        let [dy, dgamma, dbeta, dw, db] = backward_host(&values(&s.y), cin, norm, &values(&s.w), &values(&g), cout, wanted);
+        let [dy, dgamma, dbeta, dw, db] = backward_host(&values(&s.y), cin, norm, &values(&s.w), OutputGrad::Given(&values(&g)), cout, wanted);
         [dy.map(|v| flex_tensor(v, [rows, cin])), dgamma.map(flex_vector), dbeta.map(flex_vector), dw.map(|v| flex_tensor(v, [cout, cin])), db.map(flex_vector)]
+    }
+
+    fn normalized_linear_max_backward(s: PooledState<Self>, g: FloatTensor<Self>, wanted: Wanted) -> [Option<FloatTensor<Self>>; 7] {
+        let (rows, cin) = dims2(&s.conv.y, "normalized_linear_max's input");
+        let (cout, _) = dims2(&s.conv.w, "normalized_linear_max's weight");
+        let c = &s.conv;
+        let p = [values(&c.mean), values(&c.var), values(&c.gamma), values(&c.beta), values(&s.mean2), values(&s.var2), values(&s.gamma2), values(&s.beta2)];
+        let [mean, var, gamma, beta, mean2, var2, gamma2, beta2] = p.each_ref().map(|t| t.as_ref());
+        let (pooled, at_max, g) = (values(&s.pooled), values(&s.at_max), values(&g));
+        // the pooled BatchNorm's sums (over the pooled values only), then its backward's factors
+        let (sum_g, sum_gx) = channel_sums(pooled.len(), cout, |r, a, b| k_pooled_grad_sums(&at_max[r.clone()], &pooled[r.clone()], &g[r], mean2, a, b));
+        let k2 = InputGrad::new(&sum_g, &sum_gx, rows, gamma2, var2, c.epsilon);
+        let scale2 = scales(gamma2, var2, c.epsilon);
+        let out = values(&s.out);
+        let source = OutputGrad::Pooled(PooledGrad { y: &out, group: s.group, pooled: &pooled, g: &g, factors: [mean2, &scale2, beta2, &k2.k_scale, &k2.k_mean, &k2.k_proj] });
+        let norm = Norm { mean, var, gamma, beta, epsilon: c.epsilon };
+        let [dy, dgamma, dbeta, dw, db] = backward_host(&values(&c.y), cin, norm, &values(&c.w), source, cout, wanted);
+        [
+            dy.map(|v| flex_tensor(v, [rows, cin])),
+            dgamma.map(flex_vector),
+            dbeta.map(flex_vector),
+            dw.map(|v| flex_tensor(v, [cout, cin])),
+            db.map(flex_vector),
+            Some(flex_vector(k2.gamma_grad)),
+            Some(flex_vector(k2.beta_grad)),
+        ]
+    }
+}
+
+#[derive(Debug)]
+struct NormalizedLinearMaxOp;
+
+impl<B: NormalizedConvBackend + NormalizedConvBackward> Backward<B, 7> for NormalizedLinearMaxOp {
+    type State = PooledState<B>;
+
+    fn backward(self, ops: Ops<Self::State, 7>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = grads.consume::<B>(&ops.node);
+        let [y, gamma, beta, w, b, _, _] = ops.parents.each_ref().map(Option::is_some);
+        let out = B::normalized_linear_max_backward(ops.state, grad, Wanted { y, gamma, beta, w, b });
+        for (node, g) in ops.parents.into_iter().zip(out) {
+            if let (Some(node), Some(g)) = (node, g) {
+                grads.register::<B>(node.id, g);
+            }
+        }
     }
 }
 
@@ -358,6 +517,42 @@ impl<B: NormalizedConvBackend + NormalizedConvBackward, C: CheckpointStrategy> N
         let inner = <Self as AutodiffBackend>::from_inner;
         (out, inner(m), inner(v))
     }
+
+    fn normalized_linear_max_train(
+        y: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f32,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        gamma2: FloatTensor<Self>,
+        beta2: FloatTensor<Self>,
+        group: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (yp, yn) = y.into_parts();
+        let (gp, gn) = gamma.into_parts();
+        let (bp, bn) = beta.into_parts();
+        let (wp, wn) = w.into_parts();
+        let (cp, cn) = b.into_parts();
+        let (g2p, g2n) = gamma2.into_parts();
+        let (b2p, b2n) = beta2.into_parts();
+        // the statistics are state, not parents (see normalized_linear_train)
+        let (mean, var) = (mean.into_parts().0, var.into_parts().0);
+        let (pooled, at_max, out, m, v) =
+            B::normalized_linear_max_train(yp.clone(), mean.clone(), var.clone(), gp.clone(), bp.clone(), epsilon, wp.clone(), cp, g2p.clone(), b2p.clone(), group);
+        let tracked = match NormalizedLinearMaxOp.prepare::<C>([yn, gn, bn, wn, cn, g2n, b2n]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let conv = State { y: yp, mean, var, gamma: gp, beta: bp, epsilon, w: wp };
+                let state = PooledState { conv, out: out.clone(), mean2: m.clone(), var2: v.clone(), gamma2: g2p, beta2: b2p, pooled: pooled.clone(), at_max: at_max.clone(), group };
+                prep.finish(state, pooled)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(pooled),
+        };
+        let inner = <Self as AutodiffBackend>::from_inner;
+        (tracked, inner(at_max), inner(out), inner(m), inner(v))
+    }
 }
 
 /// A conv's output in training with its batch statistics (mean and biased variance over the
@@ -393,6 +588,30 @@ impl Normalized {
             d(b),
         );
         Normalized { y: Tensor::from_dispatch(y), mean: Tensor::<1>::from_dispatch(mean).detach(), var: Tensor::<1>::from_dispatch(var).detach() }
+    }
+
+    /// [`Normalized::linear`] followed by the output's train-mode BatchNorm (`gamma2`, `beta2`,
+    /// the same `epsilon`) + ReLU and the max over each group of `group` rows, as one op: the
+    /// pooled `[rows / group, out]` and the conv output's mean and biased variance (detached,
+    /// for that BatchNorm's running statistics). Only where
+    /// [`crate::batch_norm_relu::supported`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn linear_max(&self, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f32, w: Tensor<2>, b: Tensor<1>, gamma2: Tensor<1>, beta2: Tensor<1>, group: usize) -> (Tensor<2>, Tensor<1>, Tensor<1>) {
+        let d = |t: Tensor<1>| t.into_dispatch();
+        let (pooled, _, _, mean, var) = Dispatch::normalized_linear_max_train(
+            self.y.clone().into_dispatch(),
+            d(self.mean.clone()),
+            d(self.var.clone()),
+            d(gamma),
+            d(beta),
+            epsilon,
+            w.into_dispatch(),
+            d(b),
+            d(gamma2),
+            d(beta2),
+            group,
+        );
+        (Tensor::from_dispatch(pooled), Tensor::<1>::from_dispatch(mean).detach(), Tensor::<1>::from_dispatch(var).detach())
     }
 }
 
@@ -536,5 +755,67 @@ mod tests {
         for (name, e) in errors {
             assert!(e <= 1e-6, "{name}: relative difference {e:e} from f64");
         }
+    }
+
+    /// The pooled op (the last conv, its BatchNorm + ReLU and the max over groups) against the
+    /// two ops it replaces ([`Normalized::linear`], then
+    /// `batch_norm_relu::batch_norm_relu_max_given`), through autodiff on flex: the pooled
+    /// output, the statistics and every gradient. Each group repeats its first row at its end,
+    /// as ball query pads a group, so the conv's output has ties at the maxima.
+    #[test]
+    fn pooled_op_equals_the_conv_then_the_pooled_batch_norm() {
+        let dev = Device::flex().autodiff();
+        let (groups, group, real, c0, c1) = (150usize, 36usize, 30usize, 20usize, 24usize);
+        let eps = 1e-5f32;
+        let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &dev);
+        let t2 = |v: Vec<f32>, s: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v, s), &dev);
+        let rows: Vec<i64> = (0..groups * group).map(|r| (real * (r / group) + if r % group < real { r % group } else { 0 }) as i64).collect();
+        let idx = burn::tensor::Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(rows.clone(), [rows.len()]), &dev);
+        let g = t2(values(groups * c1, 28, -1.0, 1.0), [groups, c1]);
+        // each way on its own leaves (a tape is consumed by its backward): the pooled output,
+        // the conv output's statistics, and the gradients of x, w, b, gamma, beta, gamma 2, beta 2
+        let run = |fused: bool| {
+            let x = t2(values(groups * real * c0, 21, -2.0, 3.0), [groups * real, c0]).require_grad();
+            let gamma = t1(values(c0, 22, 0.5, 1.5)).require_grad();
+            let beta = t1(values(c0, 23, -0.3, 0.3)).require_grad();
+            let w = t2(values(c1 * c0, 24, -0.5, 0.5), [c1, c0]).require_grad();
+            let b = t1(values(c1, 25, -0.2, 0.2)).require_grad();
+            let gamma2 = t1(values(c1, 26, 0.5, 1.5)).require_grad();
+            // some channels shifted far down, so that some groups' maxima are clipped to zero
+            let beta2 = t1(values(c1, 27, -3.0, 0.3)).require_grad();
+            let map = Normalized::of(x.clone().select(0, idx.clone()));
+            let (pooled, mean2, var2) = if fused {
+                map.linear_max(gamma.clone(), beta.clone(), eps, w.clone(), b.clone(), gamma2.clone(), beta2.clone(), group)
+            } else {
+                let conv = map.linear(gamma.clone(), beta.clone(), eps, w.clone(), b.clone());
+                let pooled = crate::batch_norm_relu::batch_norm_relu_max_given(conv.y, conv.mean.clone(), conv.var.clone(), gamma2.clone(), beta2.clone(), eps, group);
+                (pooled, conv.mean, conv.var)
+            };
+            let grads = (pooled.clone() * g.clone()).sum().backward();
+            let vectors = [&b, &gamma, &beta, &gamma2, &beta2].map(|t| t.grad(&grads).unwrap().unsqueeze_dim::<2>(0));
+            (pooled.inner(), [mean2.inner().unsqueeze_dim::<2>(0), var2.inner().unsqueeze_dim::<2>(0)], [x.grad(&grads).unwrap(), w.grad(&grads).unwrap()], vectors)
+        };
+        let (ours, theirs) = (run(true), run(false));
+        let positive: f32 = theirs.0.clone().greater_elem(0.0).float().mean().into_scalar();
+        assert!((0.3..0.97).contains(&positive), "share of positive pooled outputs {positive}");
+        let mut report = vec![
+            ("pooled output", max_rel(ours.0, theirs.0)),
+            ("the conv output's mean", max_rel(ours.1[0].clone(), theirs.1[0].clone())),
+            ("the conv output's variance", max_rel(ours.1[1].clone(), theirs.1[1].clone())),
+            ("input gradient", max_rel(ours.2[0].clone(), theirs.2[0].clone())),
+            ("weight gradient", max_rel(ours.2[1].clone(), theirs.2[1].clone())),
+        ];
+        for (k, name) in ["gamma", "beta", "gamma 2", "beta 2"].into_iter().enumerate() {
+            report.push((name, max_rel(ours.3[k + 1].clone(), theirs.3[k + 1].clone())));
+        }
+        // a bias before a BatchNorm: zero up to rounding on both sides, on beta 2's scale
+        let diff: f32 = (ours.3[0].clone() - theirs.3[0].clone()).abs().max().into_scalar();
+        let scale: f32 = theirs.3[4].clone().abs().max().into_scalar();
+        report.push(("bias gradient (on beta 2's scale)", diff / scale));
+        for (name, e) in &report {
+            eprintln!("{name}: relative difference {e:e}");
+        }
+        let failed: Vec<&str> = report.iter().filter(|(_, e)| !(*e <= 1e-5)).map(|(n, _)| *n).collect();
+        assert!(failed.is_empty(), "beyond 1e-5: {failed:?}");
     }
 }

@@ -136,10 +136,7 @@ impl ConvBn2d {
     /// The 1x1 conv of a grouped map, from the points it groups, with its batch statistics (the
     /// CPU backend only, see [`crate::grouped_conv`]).
     fn grouped_conv_only(&self, xyz: Tensor<2>, centres: Tensor<2>, feats: Tensor<2>, groups: crate::grouped_conv::Groups) -> Normalized {
-        let [o, i, _, _] = self.conv.weight.dims();
-        let w = self.conv.weight.val().reshape([o, i]);
-        // a bias of zeros where there is none: a constant, so it gets no gradient
-        let b = self.conv.bias.as_ref().map(|b| b.val()).unwrap_or_else(|| Tensor::zeros([o], &w.device()));
+        let (w, b) = conv_weights(&self.conv);
         crate::grouped_conv::grouped_conv(xyz, centres, feats, w, b, groups)
     }
 }
@@ -268,25 +265,46 @@ fn fused_training(bn: &BatchNorm, device: &Device) -> bool {
 
 /// [`finish_mlp_pool`] in training on the CPU backend: each inner BatchNorm + ReLU with the
 /// conv after it is one op ([`crate::normalized_conv`]) that never writes the rectified map and
-/// hands the next BatchNorm its statistics; the last BatchNorm + ReLU with the max-pool
-/// ([`crate::batch_norm_relu::batch_norm_relu_max_given`]).
+/// hands the next BatchNorm its statistics; the last of them also does the last BatchNorm + ReLU
+/// and the max-pool, whose backward is made block by block from the pooled gradient
+/// ([`Normalized::linear_max`]). A one-layer MLP pools with
+/// [`crate::batch_norm_relu::batch_norm_relu_max_given`].
 fn fused_mlp_pool(layers: &[ConvBn2d], mut map: Normalized, ns: usize) -> Tensor<2> {
-    for pair in layers.windows(2) {
-        let (bn, conv) = (&pair[0].bn, &pair[1].conv);
-        let [o, i, _, _] = conv.weight.dims();
-        let w = conv.weight.val().reshape([o, i]);
-        // a bias of zeros where there is none: a constant, so it gets no gradient
-        let b = conv.bias.as_ref().map(|b| b.val()).unwrap_or_else(|| Tensor::zeros([o], &w.device()));
+    let Some((last, inner)) = layers.split_last() else { return max_pool_groups(map.y, ns) };
+    let Some((before, _)) = inner.split_last() else {
+        let [m, c] = map.y.dims();
+        let pooled = crate::batch_norm_relu::batch_norm_relu_max_given(map.y, map.mean.clone(), map.var.clone(), last.bn.gamma.val(), last.bn.beta.val(), last.bn.epsilon as f32, ns);
+        update_running_stats(&last.bn, map.mean, map.var, m, c);
+        return pooled;
+    };
+    for pair in inner.windows(2) {
+        let (bn, (w, b)) = (&pair[0].bn, conv_weights(&pair[1].conv));
         let next = map.linear(bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, w, b);
         let [m, c] = map.y.dims();
         update_running_stats(bn, map.mean, map.var, m, c);
         map = next;
     }
-    let bn = &layers.last().expect("an MLP with layers").bn;
-    let [m, c] = map.y.dims();
-    let pooled = crate::batch_norm_relu::batch_norm_relu_max_given(map.y, map.mean.clone(), map.var.clone(), bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, ns);
+    let ((w, b), [m, c]) = (conv_weights(&last.conv), map.y.dims());
+    let (bn, bn2) = (&before.bn, &last.bn);
+    if bn.epsilon != bn2.epsilon {
+        // one op takes one epsilon for both BatchNorms: two ops where they differ
+        let next = map.linear(bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, w, b);
+        update_running_stats(bn, map.mean, map.var, m, c);
+        return fused_mlp_pool(std::slice::from_ref(last), next, ns);
+    }
+    let (pooled, mean2, var2) = map.linear_max(bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, w, b, bn2.gamma.val(), bn2.beta.val(), ns);
     update_running_stats(bn, map.mean, map.var, m, c);
+    update_running_stats(bn2, mean2, var2, m, bn2.gamma.dims()[0]);
     pooled
+}
+
+/// A 1x1 `Conv2d`'s weight as `[out, in]` and its bias (zeros where it has none: a constant,
+/// so it gets no gradient).
+fn conv_weights(conv: &Conv2d) -> (Tensor<2>, Tensor<1>) {
+    let [o, i, _, _] = conv.weight.dims();
+    let w = conv.weight.val().reshape([o, i]);
+    let b = conv.bias.as_ref().map(|b| b.val()).unwrap_or_else(|| Tensor::zeros([o], &w.device()));
+    (w, b)
 }
 
 /// `max_pool_groups(batch_norm_relu_rows(bn, x), ns)`. In training on the CPU backend, one
