@@ -15,6 +15,11 @@
 //! is written once and BatchNorm's sums taken on it in cache, and one pass then turns it into
 //! the gradient of the map before the BatchNorm.
 //!
+//! The MLP's last conv comes with its own BatchNorm + ReLU and the max over each group of
+//! samples ([`Normalized::linear_max`]): forward as the batch_norm_relu module's pooled op after
+//! the conv; backward, the conv output's gradient is made block by block from the pooled one
+//! (the same kernel as that op's) while the block is in cache, never written as a map.
+//!
 //! The statistics given with the input must be exactly its batch statistics: the backward
 //! differentiates through them as functions of the input (the full BatchNorm gradient). They
 //! come from the op that wrote the map: this op, or [`batch_statistics`] for a map from
