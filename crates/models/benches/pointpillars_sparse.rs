@@ -25,6 +25,7 @@ use burn::module::Param;
 use burn::tensor::{Device, Tensor, TensorData};
 use models::layers::Layer;
 use models::pointpillars::host::Profile;
+use models::pointpillars::postprocess::RawBox;
 use models::pointpillars::{PointPillars, PointPillarsConfig, PointPillarsNet};
 use models::Engine;
 use std::path::PathBuf;
@@ -86,7 +87,7 @@ fn main() {
         ids.len(),
         std::env::var("HLCF_PP_WEIGHTS").unwrap_or_else(|_| "random, BatchNorm shifts random".into())
     );
-    println!("frame   pillars  dense ms  sparse ms  ratio  head maps max |diff| / max  boxes (dense, sparse, dense with a sparse twin)");
+    println!("frame   pillars  dense ms  sparse ms  ratio  head maps max |diff| / max  boxes (dense, sparse, dense with a sparse twin, the rest tied, neither)");
     let (mut all_dense, mut all_sparse) = (Vec::new(), Vec::new());
     // pfn, backbone, neck + head (the sparse path computes the two fused, by rows)
     let mut stage: [(Vec<f64>, Vec<f64>); 3] = std::array::from_fn(|_| (Vec::new(), Vec::new()));
@@ -123,13 +124,18 @@ fn main() {
         let (bd, bs) = (net.postprocess(&md), net.postprocess(&ms));
         // a dense box's twin: same label, score within 1e-5, every coordinate within 1e-4 (random
         // weights give runs of equal scores, whose order rounding may change)
-        let twins = bd
-            .iter()
-            .filter(|a| bs.iter().any(|b| a.label == b.label && (a.score - b.score).abs() < 1e-5 && a.bbox.iter().zip(&b.bbox).all(|(p, q)| (p - q).abs() < 1e-4)))
-            .count();
+        let same_score = |a: &RawBox, b: &RawBox| a.label == b.label && (a.score - b.score).abs() < 1e-5;
+        let (twinned, rest): (Vec<_>, Vec<_>) =
+            bd.iter().partition(|a| bs.iter().any(|b| same_score(a, b) && a.bbox.iter().zip(&b.bbox).all(|(p, q)| (p - q).abs() < 1e-4)));
+        let twins = twinned.len();
+        // the rest, tied: another dense box of its label has its score, and the sparse path
+        // kept a box of that label and score (equal scores leave top-k and NMS free to keep
+        // either box, and rounding decides which)
+        let tied = rest.iter().filter(|a| bd.iter().filter(|b| same_score(a, b)).count() > 1 && bs.iter().any(|b| same_score(a, b))).count();
+        let neither = rest.len() - tied;
         let (d, s) = (median(td), median(ts));
         println!(
-            "{id}  {:7}  {d:8.1}  {s:9.1}  {:5.2}  {diff:.2e} / {scale:.2e}  {} {} {twins}",
+            "{id}  {:7}  {d:8.1}  {s:9.1}  {:5.2}  {diff:.2e} / {scale:.2e}  {} {} {twins} {tied} {neither}",
             vox.len(),
             d / s,
             bd.len(),
