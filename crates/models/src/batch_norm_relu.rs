@@ -146,6 +146,60 @@ kernel! {
 }
 
 kernel! {
+    /// `x += bias` row by row, then [`k_shifted_sums`] of the result into `sums`.
+    pub(crate) fn k_biased_shifted_sums(x: &mut [f32], bias: &[f32], shift: &[f32], sums: [&mut [f64]; 2]) {
+        let c = shift.len();
+        if c == 0 {
+            return;
+        }
+        let [a, b] = sums;
+        let (bias, a, b) = (&bias[..c], &mut a[..c], &mut b[..c]);
+        let (mut ra, mut rb) = (vec![0f32; c], vec![0f32; c]);
+        for run in x.chunks_mut(F32_RUN * c) {
+            ra.fill(0.0);
+            rb.fill(0.0);
+            for row in run.chunks_exact_mut(c) {
+                let row = &mut row[..c];
+                for j in 0..c {
+                    let v = row[j] + bias[j];
+                    row[j] = v;
+                    let d = v - shift[j];
+                    ra[j] += d;
+                    rb[j] += d * d;
+                }
+            }
+            for j in 0..c {
+                a[j] += ra[j] as f64;
+                b[j] += rb[j] as f64;
+            }
+        }
+    }
+}
+
+kernel! {
+    /// Per group of `group` rows of `x` (`[rows, c]`), the largest and the smallest value of each
+    /// channel, into `high` and `low` (`[rows / group, c]`).
+    pub(crate) fn k_group_extremes(x: &[f32], c: usize, group: usize, high: &mut [f32], low: &mut [f32]) {
+        if c == 0 || group == 0 {
+            return;
+        }
+        for ((xg, hr), lr) in x.chunks_exact(group * c).zip(high.chunks_exact_mut(c)).zip(low.chunks_exact_mut(c)) {
+            let (head, rest) = xg.split_at(c);
+            let (hr, lr) = (&mut hr[..c], &mut lr[..c]);
+            hr.copy_from_slice(head);
+            lr.copy_from_slice(head);
+            for xr in rest.chunks_exact(c) {
+                let xr = &xr[..c];
+                for j in 0..c {
+                    hr[j] = if xr[j] > hr[j] { xr[j] } else { hr[j] };
+                    lr[j] = if xr[j] < lr[j] { xr[j] } else { lr[j] };
+                }
+            }
+        }
+    }
+}
+
+kernel! {
     /// `y = max(0, (x - mean) * scale + beta)`, row by row.
     pub(crate) fn k_output(x: &[f32], y: &mut [f32], mean: &[f32], scale: &[f32], beta: &[f32]) {
         let c = mean.len();
@@ -422,6 +476,19 @@ impl Moments {
         }
         self.rows += x.len() / c;
         k_shifted_sums(x, &self.shift, &mut self.s1, &mut self.s2);
+    }
+
+    /// Adds `bias` to every row of `x` (`[rows, c]`) in place, then the rows, in one pass.
+    pub(crate) fn add_biased(&mut self, x: &mut [f32], bias: &[f32]) {
+        let c = self.s1.len();
+        if x.len() < c || c == 0 {
+            return;
+        }
+        if self.rows == 0 {
+            self.shift = x[..c].iter().zip(bias).map(|(v, b)| v + b).collect();
+        }
+        self.rows += x.len() / c;
+        k_biased_shifted_sums(x, bias, &self.shift, [&mut self.s1, &mut self.s2]);
     }
 
     /// The mean and biased variance of every run's rows, merged in order.

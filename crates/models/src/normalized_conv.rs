@@ -31,7 +31,7 @@
 //! other devices keep the composition in [`crate::frustum_pointnet::network`].
 
 use crate::batch_norm_relu::{
-    channel_sums, k_input_grad_in_place, k_output, k_output_and_grad_sums, k_pooled_grad_sums, k_pooled_input_grad, max_forward_given, scales, statistics,
+    channel_sums, k_group_extremes, k_input_grad_in_place, k_output, k_output_and_grad_sums, k_pooled_grad_sums, k_pooled_input_grad, scales, statistics,
     InputGrad, Moments,
 };
 use crate::cpu_engine::{matmul, View};
@@ -120,20 +120,6 @@ fn zeroed(block: &mut [MaybeUninit<f32>]) -> &mut [f32] {
         std::ptr::write_bytes(block.as_mut_ptr(), 0, block.len());
         std::slice::from_raw_parts_mut(block.as_mut_ptr().cast::<f32>(), block.len())
     }
-}
-
-/// `block` set to `value` row by row (`value` one row), returned initialised.
-fn filled<'a>(block: &'a mut [MaybeUninit<f32>], value: &[f32]) -> &'a mut [f32] {
-    let c = value.len();
-    assert!(c > 0 && block.len() % c == 0, "a block of whole rows");
-    for row in block.chunks_exact_mut(c) {
-        row.iter_mut().zip(value).for_each(|(d, &v)| {
-            d.write(v);
-        });
-    }
-    // SAFETY: every element was written above (whole rows of c); MaybeUninit<f32> has f32's
-    // layout
-    unsafe { std::slice::from_raw_parts_mut(block.as_mut_ptr().cast::<f32>(), block.len()) }
 }
 
 /// The BatchNorm of the op's input: its batch statistics and parameters.
@@ -240,36 +226,82 @@ pub trait NormalizedConvBackward: Backend {
 
 /// The forward on host slices: the output `[rows, cout]`, its mean and biased variance.
 pub fn forward_host(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], b: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (out, mean, var, _) = forward_blocks(y, cin, norm, w, b, None);
+    (out, mean, var)
+}
+
+/// [`forward_host`], and where `group` is given, the largest and smallest output of each channel
+/// over each group of `group` rows (`[rows / group, cout]` each), taken while the block is in
+/// cache.
+#[allow(clippy::type_complexity)]
+fn forward_blocks(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], b: &[f32], group: Option<usize>) -> (Vec<f32>, Vec<f32>, Vec<f32>, Option<[Vec<f32>; 2]>) {
     let cout = b.len();
     let rows = y.len() / cin;
     let scale = scales(norm.gamma, norm.var, norm.epsilon);
-    let (block, task) = partition(rows, cin, cout, 1);
+    let g = group.unwrap_or(1);
+    let (block, task) = partition(rows, cin, cout, g);
+    let mut extremes = group.map(|_| [vec![0f32; rows / g * cout], vec![0f32; rows / g * cout]]);
     let mut out: Vec<f32> = Vec::with_capacity(rows * cout);
-    let moments: Vec<Moments> = out.spare_capacity_mut()[..rows * cout]
-        .par_chunks_mut(task * cout)
-        .zip(y.par_chunks(task * cin))
-        .map_init(
-            || vec![0f32; block * cin],
-            |z, (o, yt)| {
-                let mut m = Moments::new(cout);
-                for (ob, yb) in o.chunks_mut(block * cout).zip(yt.chunks(block * cin)) {
-                    let n = yb.len() / cin;
-                    let z = &mut z[..n * cin];
-                    k_output(yb, z, norm.mean, &scale, norm.beta);
-                    let ob = filled(ob, b);
-                    // W^T (in x out): element (i, o) at o * in + i
-                    matmul((n, cout, cin), ob, View::rows(0, cout), true, z, View::rows(0, cin), w, View { off: 0, rs: 1, cs: cin }, Parallelism::None);
-                    m.add(ob);
-                }
-                m
-            },
-        )
-        .collect();
-    // SAFETY: the tasks above wrote every element of the first rows * cout (each block filled
-    // with the bias rows, then accumulated onto)
+    let run = |z: &mut Vec<f32>, o: &mut [MaybeUninit<f32>], yt: &[f32], mut ext: Option<(&mut [f32], &mut [f32])>| {
+        let mut m = Moments::new(cout);
+        for (k, (ob, yb)) in o.chunks_mut(block * cout).zip(yt.chunks(block * cin)).enumerate() {
+            let n = yb.len() / cin;
+            let z = &mut z[..n * cin];
+            k_output(yb, z, norm.mean, &scale, norm.beta);
+            let ob = zeroed(ob);
+            // W^T (in x out): element (i, o) at o * in + i
+            matmul((n, cout, cin), ob, View::rows(0, cout), false, z, View::rows(0, cin), w, View { off: 0, rs: 1, cs: cin }, Parallelism::None);
+            // the bias added in the moments' pass over the block
+            m.add_biased(ob, b);
+            if let Some((high, low)) = ext.as_mut() {
+                let (q0, q1) = (k * block / g * cout, (k * block + n) / g * cout);
+                k_group_extremes(ob, cout, g, &mut high[q0..q1], &mut low[q0..q1]);
+            }
+        }
+        m
+    };
+    let out_tasks = out.spare_capacity_mut()[..rows * cout].par_chunks_mut(task * cout).zip(y.par_chunks(task * cin));
+    let moments: Vec<Moments> = match extremes.as_mut() {
+        Some([high, low]) => {
+            let per_task = task / g * cout;
+            out_tasks
+                .zip(high.par_chunks_mut(per_task).zip(low.par_chunks_mut(per_task)))
+                .map_init(|| vec![0f32; block * cin], |z, ((o, yt), (h, l))| run(z, o, yt, Some((h, l))))
+                .collect()
+        }
+        None => out_tasks.map_init(|| vec![0f32; block * cin], |z, (o, yt)| run(z, o, yt, None)).collect(),
+    };
+    // SAFETY: the tasks above wrote every element of the first rows * cout (each block
+    // zero-filled, then the product written over it)
     unsafe { out.set_len(rows * cout) };
     let (mean, var) = Moments::merge(cout, moments);
-    (out, mean, var)
+    (out, mean, var, extremes)
+}
+
+/// The pooled output of BatchNorm (`mean`, `scale`, `beta` per channel) + ReLU over groups of
+/// `group` rows of `out`, and the input at each pooled maximum, from each group's largest and
+/// smallest input (`high`, `low`): `relu((x - mean) * scale + beta)` is monotonic in x for each
+/// channel, in f32 too (each step rounds monotonically), so its maximum over a group is taken
+/// at the largest x where the scale is positive, at the smallest where it is negative, and
+/// anywhere (the group's first row, as PyTorch's max) where it is zero. (Where distinct inputs
+/// round to the same maximal output, the input kept is the extreme one rather than the first:
+/// the same pooled value, an input within rounding of the first's.)
+fn pool_from_extremes(out: &[f32], group: usize, [high, low]: [&[f32]; 2], [mean, scale, beta]: [&[f32]; 3]) -> [Vec<f32>; 2] {
+    let c = mean.len();
+    let (mut pooled, mut at_max) = (vec![0f32; high.len()], vec![0f32; high.len()]);
+    for (q, (pr, ar)) in pooled.chunks_exact_mut(c).zip(at_max.chunks_exact_mut(c)).enumerate() {
+        let first = &out[q * group * c..(q * group + 1) * c];
+        for j in 0..c {
+            let x = match scale[j] {
+                k if k > 0.0 => high[q * c + j],
+                k if k < 0.0 => low[q * c + j],
+                _ => first[j],
+            };
+            ar[j] = x;
+            pr[j] = ((x - mean[j]) * scale[j] + beta[j]).max(0.0);
+        }
+    }
+    [pooled, at_max]
 }
 
 /// What one backward task sums.
@@ -408,10 +440,15 @@ impl NormalizedConvBackend for Flex {
         let (rows, _) = dims2(&y, "normalized_linear_max's input");
         let (cout, _) = dims2(&w, "normalized_linear_max's weight");
         assert!(group > 0 && rows % group == 0, "normalized_linear_max: {rows} rows in groups of {group}");
-        let (out, m, v) = Self::normalized_linear_train(y, mean, var, gamma, beta, epsilon, w, b);
-        let p = [values(&m), values(&v), values(&gamma2), values(&beta2)];
-        let [pooled, at_max] = max_forward_given(&values(&out), cout, group, p.each_ref().map(|t| t.as_ref()), epsilon);
-        (flex_tensor(pooled, [rows / group, cout]), flex_tensor(at_max, [rows / group, cout]), out, m, v)
+        let (_, cin) = dims2(&y, "normalized_linear_max's input");
+        let p = [values(&mean), values(&var), values(&gamma), values(&beta), values(&b), values(&gamma2), values(&beta2)];
+        let [mean, var, gamma, beta, b, gamma2, beta2] = p.each_ref().map(|t| t.as_ref());
+        let norm = Norm { mean, var, gamma, beta, epsilon };
+        let (out, m, v, extremes) = forward_blocks(&values(&y), cin, norm, &values(&w), b, Some(group));
+        let [high, low] = extremes.expect("extremes were asked for");
+        let scale2 = scales(gamma2, &v, epsilon);
+        let [pooled, at_max] = pool_from_extremes(&out, group, [&high, &low], [&m, &scale2, beta2]);
+        (flex_tensor(pooled, [rows / group, cout]), flex_tensor(at_max, [rows / group, cout]), flex_tensor(out, [rows, cout]), flex_vector(m), flex_vector(v))
     }
 }
 
@@ -785,7 +822,11 @@ mod tests {
             let beta = t1(values(c0, 23, -0.3, 0.3)).require_grad();
             let w = t2(values(c1 * c0, 24, -0.5, 0.5), [c1, c0]).require_grad();
             let b = t1(values(c1, 25, -0.2, 0.2)).require_grad();
-            let gamma2 = t1(values(c1, 26, 0.5, 1.5)).require_grad();
+            // negative scales (the pool keeps a group's smallest input) and one of zero (its
+            // first row), beside positive ones
+            let mut gamma2 = values(c1, 26, -1.5, 1.5);
+            gamma2[0] = 0.0;
+            let gamma2 = t1(gamma2).require_grad();
             // some channels shifted far down, so that some groups' maxima are clipped to zero
             let beta2 = t1(values(c1, 27, -3.0, 0.3)).require_grad();
             let map = Normalized::of(x.clone().select(0, idx.clone()));
