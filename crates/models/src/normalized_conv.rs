@@ -16,9 +16,11 @@
 //! the gradient of the map before the BatchNorm.
 //!
 //! The MLP's last conv comes with its own BatchNorm + ReLU and the max over each group of
-//! samples ([`Normalized::linear_max`]): forward as the batch_norm_relu module's pooled op after
-//! the conv; backward, the conv output's gradient is made block by block from the pooled one
-//! (the same kernel as that op's) while the block is in cache, never written as a map.
+//! samples ([`Normalized::linear_max`]): forward, each group's largest and smallest conv output
+//! per channel are kept in the block loop and the pool is taken from them once the statistics
+//! are known (the map is not read again); backward, the conv output's gradient is made block by
+//! block from the pooled one (the batch_norm_relu module's pooled kernel) while the block is in
+//! cache, never written as a map.
 //!
 //! The statistics given with the input must be exactly its batch statistics: the backward
 //! differentiates through them as functions of the input (the full BatchNorm gradient). They
