@@ -178,6 +178,48 @@ pub(crate) fn matmul(
     }
 }
 
+/// dst (m x n, rows of `n` at a stride of `n`) = lhs (m x k) * rhs (k x n) into uninitialised
+/// memory; returns `dst` initialised. Saves zero-filling a buffer the product overwrites.
+pub(crate) fn matmul_uninit<'a>((m, n, k): (usize, usize, usize), dst: &'a mut [std::mem::MaybeUninit<f32>], lhs: &[f32], l: View, rhs: &[f32], r: View) -> &'a mut [f32] {
+    assert_eq!(dst.len(), m * n, "host engine: output size");
+    assert!(k > 0, "host engine: a product over nothing would leave its output unwritten");
+    if m == 0 || n == 0 {
+        return &mut [];
+    }
+    l.check(m, k, lhs.len(), "left");
+    r.check(k, n, rhs.len(), "right");
+    // SAFETY: the views lie inside their slices (checked above) and dst holds m x n values. With
+    // `read_dst` false gemm zeroes alpha, and its kernels then write each output element
+    // without reading it (gemm-common 0.19: `gemm_basic_generic` sets alpha to zero, the
+    // microkernels' `alpha_status == 0` stores `beta * acc`); a k split into several blocks
+    // reads only what the first block wrote. So no uninitialised value is read, and every one
+    // is written.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr().cast::<f32>(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr().add(l.off),
+            l.cs as isize,
+            l.rs as isize,
+            rhs.as_ptr().add(r.off),
+            r.cs as isize,
+            r.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
+        std::slice::from_raw_parts_mut(dst.as_mut_ptr().cast::<f32>(), dst.len())
+    }
+}
+
 /// Rows per block of [`transposed_product`].
 const PRODUCT_BLOCK_ROWS: usize = 32768;
 

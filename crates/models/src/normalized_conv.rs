@@ -36,7 +36,7 @@ use crate::batch_norm_relu::{
     channel_sums, k_group_extremes, k_input_grad_in_place, k_output, k_output_and_grad_sums, k_pooled_grad_sums, k_pooled_input_grad, scales, statistics,
     InputGrad, Moments,
 };
-use crate::cpu_engine::{matmul, View};
+use crate::cpu_engine::{matmul, matmul_uninit, View};
 use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
 use crate::simd::k_column_sums;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -111,16 +111,6 @@ impl OutputGrad<'_> {
                 unsafe { std::slice::from_raw_parts(out.as_ptr().cast::<f32>(), out.len()) }
             }
         }
-    }
-}
-
-/// `block` zero-filled, returned initialised.
-fn zeroed(block: &mut [MaybeUninit<f32>]) -> &mut [f32] {
-    // SAFETY: all-zero bytes are the f32 0.0, written over the whole block; MaybeUninit<f32>
-    // has f32's layout
-    unsafe {
-        std::ptr::write_bytes(block.as_mut_ptr(), 0, block.len());
-        std::slice::from_raw_parts_mut(block.as_mut_ptr().cast::<f32>(), block.len())
     }
 }
 
@@ -250,9 +240,8 @@ fn forward_blocks(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], b: &[f32], g
             let n = yb.len() / cin;
             let z = &mut z[..n * cin];
             k_output(yb, z, norm.mean, &scale, norm.beta);
-            let ob = zeroed(ob);
             // W^T (in x out): element (i, o) at o * in + i
-            matmul((n, cout, cin), ob, View::rows(0, cout), false, z, View::rows(0, cin), w, View { off: 0, rs: 1, cs: cin }, Parallelism::None);
+            let ob = matmul_uninit((n, cout, cin), ob, z, View::rows(0, cin), w, View { off: 0, rs: 1, cs: cin });
             // the bias added in the moments' pass over the block
             m.add_biased(ob, b);
             if let Some((high, low)) = ext.as_mut() {
@@ -273,8 +262,8 @@ fn forward_blocks(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], b: &[f32], g
         }
         None => out_tasks.map_init(|| vec![0f32; block * cin], |z, (o, yt)| run(z, o, yt, None)).collect(),
     };
-    // SAFETY: the tasks above wrote every element of the first rows * cout (each block
-    // zero-filled, then the product written over it)
+    // SAFETY: the tasks above wrote every element of the first rows * cout (each block by its
+    // product)
     unsafe { out.set_len(rows * cout) };
     let (mean, var) = Moments::merge(cout, moments);
     (out, mean, var, extremes)
@@ -349,8 +338,7 @@ pub fn backward_host(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], g: Output
             match dyt.as_deref_mut() {
                 Some(dyt) => {
                     let at = k * block * cin;
-                    let d = zeroed(&mut dyt[at..at + n * cin]);
-                    matmul((n, cin, cout), d, View::rows(0, cin), false, gb, View::rows(0, cout), w, View::rows(0, cin), Parallelism::None);
+                    let d = matmul_uninit((n, cin, cout), &mut dyt[at..at + n * cin], gb, View::rows(0, cout), w, View::rows(0, cin));
                     k_output_and_grad_sums(yb, d, &forward, z, [&mut p.sum_g, &mut p.sum_gx]);
                 }
                 None => k_output(yb, z, norm.mean, &scale, norm.beta),
@@ -371,8 +359,8 @@ pub fn backward_host(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], g: Output
         (0..rows.div_ceil(task)).into_par_iter().map_init(scratch, |s, t| run(s, t, None)).collect()
     };
     if through {
-        // SAFETY: the tasks above wrote every element of the first rows * cin (each block
-        // zero-filled, then the product written over it)
+        // SAFETY: the tasks above wrote every element of the first rows * cin (each block by its
+        // product)
         unsafe { dy.set_len(rows * cin) };
     }
     let mut parts = parts.into_iter();
