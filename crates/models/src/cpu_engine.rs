@@ -820,6 +820,23 @@ mod tests {
         assert_eq!(b[(10 + 7) * 14 + 13], v[(h + 3) * w + 6]); // channel 1, (7, 13) <- (3, 6)
     }
 
+    /// `matmul_uninit` relies on gemm never reading its output when told not to: over a buffer
+    /// of NaNs (standing in for uninitialised memory), a read would turn the product into NaNs
+    /// (0 x NaN). Shapes as the fused convs' blocks, with k past one of gemm's depth blocks.
+    #[test]
+    fn a_product_into_uninitialised_memory_never_reads_it() {
+        for (m, n, k) in [(682, 96, 64), (512, 128, 96), (37, 5, 700), (1, 1, 1)] {
+            let a: Vec<f32> = (0..m * k).map(|i| ((i * 7) % 13) as f32 * 0.1 - 0.6).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| ((i * 5) % 11) as f32 * 0.1 - 0.5).collect();
+            let mut dst = vec![std::mem::MaybeUninit::new(f32::NAN); m * n];
+            let out = matmul_uninit((m, n, k), &mut dst, &a, View::rows(0, k), &b, View::rows(0, n)).to_vec();
+            let mut reference = vec![0f32; m * n];
+            matmul((m, n, k), &mut reference, View::rows(0, n), false, &a, View::rows(0, k), &b, View::rows(0, n), Parallelism::None);
+            assert!(out.iter().all(|v| v.is_finite()), "{m}x{n}x{k}: the product read its output");
+            assert_eq!(out, reference, "{m}x{n}x{k}");
+        }
+    }
+
     #[test]
     fn linear_is_pytorchs() {
         let (m, k, n) = (3, 5, 4);
