@@ -149,18 +149,50 @@ pub(crate) fn matmul(
     // output rows must not overlap: the product writes them from several threads
     assert!(d.cs == 1 && d.rs >= n, "host engine: overlapping output view");
     d.check(m, n, dst.len(), "output");
+    // SAFETY: the output view lies inside dst (checked above), which is borrowed mutably, so it
+    // cannot alias lhs or rhs; `product` checks the input views.
+    unsafe { product((m, n, k), dst.as_mut_ptr().add(d.off), d.rs, accumulate, (lhs, l), (rhs, r), par) }
+}
+
+/// dst (m x n, rows of `n` at a stride of `n`) = lhs (m x k) * rhs (k x n) into uninitialised
+/// memory; returns `dst` initialised. Saves zero-filling a buffer the product overwrites.
+pub(crate) fn matmul_uninit<'a>((m, n, k): (usize, usize, usize), dst: &'a mut [std::mem::MaybeUninit<f32>], lhs: &[f32], l: View, rhs: &[f32], r: View) -> &'a mut [f32] {
+    assert_eq!(dst.len(), m * n, "host engine: output size");
+    assert!(k > 0, "host engine: a product over nothing would leave its output unwritten");
+    if m == 0 || n == 0 {
+        return &mut [];
+    }
+    // SAFETY: dst holds m x n values and is borrowed mutably; `product` checks the input views.
+    // With `read_dst` false gemm zeroes alpha, and its kernels then write each output element
+    // without reading it (gemm-common 0.19: `gemm_basic_generic` sets alpha to zero, the
+    // microkernels' `alpha_status == 0` stores `beta * acc`); a k split into several blocks
+    // reads only what the first block wrote. So no uninitialised value is read, and every one
+    // is written (`a_product_into_uninitialised_memory_never_reads_it` holds this).
+    unsafe {
+        product((m, n, k), dst.as_mut_ptr().cast::<f32>(), n, false, (lhs, l), (rhs, r), Parallelism::None);
+        std::slice::from_raw_parts_mut(dst.as_mut_ptr().cast::<f32>(), dst.len())
+    }
+}
+
+/// The one `gemm` call of [`matmul`] and [`matmul_uninit`]: dst (m x n, unit column stride,
+/// row stride `rs`) = [dst +] lhs * rhs, after checking the input views against their slices.
+///
+/// # Safety
+/// `dst` must be valid for writes of the m x n view, must not alias `lhs` or `rhs`, and where
+/// `accumulate` it must hold initialised values.
+unsafe fn product((m, n, k): (usize, usize, usize), dst: *mut f32, rs: usize, accumulate: bool, (lhs, l): (&[f32], View), (rhs, r): (&[f32], View), par: Parallelism) {
     l.check(m, k, lhs.len(), "left");
     r.check(k, n, rhs.len(), "right");
-    // SAFETY: every element the call reads or writes lies inside its slice (checked above);
-    // dst is borrowed mutably, so it cannot alias lhs or rhs.
+    // SAFETY: the input views lie inside their slices (checked above); the caller vouches for
+    // dst.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr().add(d.off),
-            d.cs as isize,
-            d.rs as isize,
+            dst,
+            1,
+            rs as isize,
             accumulate,
             lhs.as_ptr().add(l.off),
             l.cs as isize,
@@ -175,48 +207,6 @@ pub(crate) fn matmul(
             false,
             par,
         )
-    }
-}
-
-/// dst (m x n, rows of `n` at a stride of `n`) = lhs (m x k) * rhs (k x n) into uninitialised
-/// memory; returns `dst` initialised. Saves zero-filling a buffer the product overwrites.
-pub(crate) fn matmul_uninit<'a>((m, n, k): (usize, usize, usize), dst: &'a mut [std::mem::MaybeUninit<f32>], lhs: &[f32], l: View, rhs: &[f32], r: View) -> &'a mut [f32] {
-    assert_eq!(dst.len(), m * n, "host engine: output size");
-    assert!(k > 0, "host engine: a product over nothing would leave its output unwritten");
-    if m == 0 || n == 0 {
-        return &mut [];
-    }
-    l.check(m, k, lhs.len(), "left");
-    r.check(k, n, rhs.len(), "right");
-    // SAFETY: the views lie inside their slices (checked above) and dst holds m x n values. With
-    // `read_dst` false gemm zeroes alpha, and its kernels then write each output element
-    // without reading it (gemm-common 0.19: `gemm_basic_generic` sets alpha to zero, the
-    // microkernels' `alpha_status == 0` stores `beta * acc`); a k split into several blocks
-    // reads only what the first block wrote. So no uninitialised value is read, and every one
-    // is written.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr().cast::<f32>(),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr().add(l.off),
-            l.cs as isize,
-            l.rs as isize,
-            rhs.as_ptr().add(r.off),
-            r.cs as isize,
-            r.rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            Parallelism::None,
-        );
-        std::slice::from_raw_parts_mut(dst.as_mut_ptr().cast::<f32>(), dst.len())
     }
 }
 
