@@ -116,32 +116,48 @@ pub struct Pooled<B: Backend> {
 /// f32 (about 4e-7 of its absolute sum) before f64 takes over.
 pub(crate) const F32_RUN: usize = 8;
 
+/// Two per-channel sums over `$rows` rows of `$c` channels: `$body` adds row `$r`'s terms to
+/// `$ra` and `$rb`, the f32 sums of the current run of [`F32_RUN`] rows, which then go into
+/// `$sums` (f64). A macro, not a function taking a closure: a closure is compiled apart from the
+/// kernel's AVX2 version that calls it and loses its vectors (a training step measured 20%
+/// slower so).
+macro_rules! run_sums {
+    ($rows:expr, $c:expr, $sums:expr, |$r:ident, $ra:ident, $rb:ident| $body:block) => {{
+        let (rows, c) = ($rows, $c);
+        let [a, b]: [&mut [f64]; 2] = $sums;
+        let (a, b) = (&mut a[..c], &mut b[..c]);
+        let (mut run_a, mut run_b) = (vec![0f32; c], vec![0f32; c]);
+        for r0 in (0..rows).step_by(F32_RUN) {
+            run_a.fill(0.0);
+            run_b.fill(0.0);
+            for $r in r0..(r0 + F32_RUN).min(rows) {
+                // equal lengths up front, so that the body's loop carries no bounds checks
+                let ($ra, $rb) = (&mut run_a[..c], &mut run_b[..c]);
+                $body
+            }
+            for j in 0..c {
+                a[j] += run_a[j] as f64;
+                b[j] += run_b[j] as f64;
+            }
+        }
+    }};
+}
+
 kernel! {
-    /// Adds `x - shift` and its square, row by row, to `a` and `b` (f64 beyond runs of
-    /// [`F32_RUN`] rows).
+    /// Adds `x - shift` and its square, row by row, to `a` and `b` (`run_sums!`).
     pub(crate) fn k_shifted_sums(x: &[f32], shift: &[f32], a: &mut [f64], b: &mut [f64]) {
         let c = shift.len();
         if c == 0 {
             return;
         }
-        let (a, b) = (&mut a[..c], &mut b[..c]);
-        let (mut ra, mut rb) = (vec![0f32; c], vec![0f32; c]);
-        for run in x.chunks(F32_RUN * c) {
-            ra.fill(0.0);
-            rb.fill(0.0);
-            for row in run.chunks_exact(c) {
-                let row = &row[..c];
-                for j in 0..c {
-                    let d = row[j] - shift[j];
-                    ra[j] += d;
-                    rb[j] += d * d;
-                }
-            }
+        run_sums!(x.len() / c, c, [a, b], |r, ra, rb| {
+            let row = &x[r * c..(r + 1) * c];
             for j in 0..c {
-                a[j] += ra[j] as f64;
-                b[j] += rb[j] as f64;
+                let d = row[j] - shift[j];
+                ra[j] += d;
+                rb[j] += d * d;
             }
-        }
+        });
     }
 }
 
@@ -152,27 +168,17 @@ kernel! {
         if c == 0 {
             return;
         }
-        let [a, b] = sums;
-        let (bias, a, b) = (&bias[..c], &mut a[..c], &mut b[..c]);
-        let (mut ra, mut rb) = (vec![0f32; c], vec![0f32; c]);
-        for run in x.chunks_mut(F32_RUN * c) {
-            ra.fill(0.0);
-            rb.fill(0.0);
-            for row in run.chunks_exact_mut(c) {
-                let row = &mut row[..c];
-                for j in 0..c {
-                    let v = row[j] + bias[j];
-                    row[j] = v;
-                    let d = v - shift[j];
-                    ra[j] += d;
-                    rb[j] += d * d;
-                }
-            }
+        let bias = &bias[..c];
+        run_sums!(x.len() / c, c, sums, |r, ra, rb| {
+            let row = &mut x[r * c..(r + 1) * c];
             for j in 0..c {
-                a[j] += ra[j] as f64;
-                b[j] += rb[j] as f64;
+                let v = row[j] + bias[j];
+                row[j] = v;
+                let d = v - shift[j];
+                ra[j] += d;
+                rb[j] += d * d;
             }
-        }
+        });
     }
 }
 
@@ -213,32 +219,23 @@ kernel! {
 
 kernel! {
     /// Adds the gradient through the ReLU, `g' = g where the output is positive` (the output's
-    /// expression of [`k_output`] before its max), and `g' * (x - mean)` to `a` and `b` (f64
-    /// beyond runs of [`F32_RUN`] rows).
+    /// expression of [`k_output`] before its max), and `g' * (x - mean)` to `a` and `b`
+    /// (`run_sums!`).
     pub(crate) fn k_grad_sums(x: &[f32], g: &[f32], bn: &[&[f32]; 3], a: &mut [f64], b: &mut [f64]) {
         let [mean, scale, beta] = *bn;
         let c = mean.len();
         if c == 0 {
             return;
         }
-        let (scale, beta, a, b) = (&scale[..c], &beta[..c], &mut a[..c], &mut b[..c]);
-        let (mut ra, mut rb) = (vec![0f32; c], vec![0f32; c]);
-        for (xs, gs) in x.chunks(F32_RUN * c).zip(g.chunks(F32_RUN * c)) {
-            ra.fill(0.0);
-            rb.fill(0.0);
-            for (xr, gr) in xs.chunks_exact(c).zip(gs.chunks_exact(c)) {
-                let (xr, gr) = (&xr[..c], &gr[..c]);
-                for j in 0..c {
-                    let gi = if (xr[j] - mean[j]) * scale[j] + beta[j] > 0.0 { gr[j] } else { 0.0 };
-                    ra[j] += gi;
-                    rb[j] += gi * (xr[j] - mean[j]);
-                }
-            }
+        let (scale, beta) = (&scale[..c], &beta[..c]);
+        run_sums!(x.len() / c, c, [a, b], |r, ra, rb| {
+            let (xr, gr) = (&x[r * c..(r + 1) * c], &g[r * c..(r + 1) * c]);
             for j in 0..c {
-                a[j] += ra[j] as f64;
-                b[j] += rb[j] as f64;
+                let gi = if (xr[j] - mean[j]) * scale[j] + beta[j] > 0.0 { gr[j] } else { 0.0 };
+                ra[j] += gi;
+                rb[j] += gi * (xr[j] - mean[j]);
             }
-        }
+        });
     }
 }
 
@@ -251,28 +248,17 @@ kernel! {
         if c == 0 {
             return;
         }
-        let [a, b] = sums;
-        let (scale, beta, a, b) = (&scale[..c], &beta[..c], &mut a[..c], &mut b[..c]);
-        let (mut ra, mut rb) = (vec![0f32; c], vec![0f32; c]);
-        let runs = x.chunks(F32_RUN * c).zip(g.chunks(F32_RUN * c)).zip(y.chunks_mut(F32_RUN * c));
-        for ((xs, gs), ys) in runs {
-            ra.fill(0.0);
-            rb.fill(0.0);
-            for ((xr, gr), yr) in xs.chunks_exact(c).zip(gs.chunks_exact(c)).zip(ys.chunks_exact_mut(c)) {
-                let (xr, gr, yr) = (&xr[..c], &gr[..c], &mut yr[..c]);
-                for j in 0..c {
-                    let t = (xr[j] - mean[j]) * scale[j] + beta[j];
-                    yr[j] = t.max(0.0);
-                    let gi = if t > 0.0 { gr[j] } else { 0.0 };
-                    ra[j] += gi;
-                    rb[j] += gi * (xr[j] - mean[j]);
-                }
-            }
+        let (scale, beta) = (&scale[..c], &beta[..c]);
+        run_sums!(x.len() / c, c, sums, |r, ra, rb| {
+            let (xr, gr, yr) = (&x[r * c..(r + 1) * c], &g[r * c..(r + 1) * c], &mut y[r * c..(r + 1) * c]);
             for j in 0..c {
-                a[j] += ra[j] as f64;
-                b[j] += rb[j] as f64;
+                let t = (xr[j] - mean[j]) * scale[j] + beta[j];
+                yr[j] = t.max(0.0);
+                let gi = if t > 0.0 { gr[j] } else { 0.0 };
+                ra[j] += gi;
+                rb[j] += gi * (xr[j] - mean[j]);
             }
-        }
+        });
     }
 }
 
