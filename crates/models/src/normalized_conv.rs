@@ -147,9 +147,9 @@ pub trait NormalizedConvBackend: Backend {
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 
     /// [`NormalizedConvBackend::normalized_linear_train`] followed by its output's train-mode
-    /// BatchNorm (`gamma2`, `beta2`) + ReLU and the max over each group of `group` rows (a
-    /// set-abstraction MLP's last layer): the pooled `[rows / group, out]`, the input at each
-    /// maximum (its first row), the conv's output, and its batch mean and biased variance.
+    /// BatchNorm (`gamma2`, `beta2`, `pool.epsilon`) + ReLU and the max over each group of
+    /// `pool.group` rows (a set-abstraction MLP's last layer): the pooled `[rows / group, out]`,
+    /// the input at each maximum, the conv's output, and its batch mean and biased variance.
     /// The backward makes the conv's output gradient block by block from the pooled one.
     #[allow(clippy::too_many_arguments)]
     fn normalized_linear_max_train(
@@ -163,7 +163,7 @@ pub trait NormalizedConvBackend: Backend {
         b: FloatTensor<Self>,
         gamma2: FloatTensor<Self>,
         beta2: FloatTensor<Self>,
-        group: usize,
+        pool: Pool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
 
@@ -192,6 +192,14 @@ pub struct State<B: Backend> {
     pub w: B::FloatTensorPrimitive,
 }
 
+/// The max-pool of [`NormalizedConvBackend::normalized_linear_max_train`]: rows per group, and
+/// the epsilon of the BatchNorm before it.
+#[derive(Debug, Clone, Copy)]
+pub struct Pool {
+    pub group: usize,
+    pub epsilon: f32,
+}
+
 /// What the pooled op's backward keeps besides [`State`]: the conv's output and its
 /// BatchNorm, the pooled output and the input at its maxima.
 #[derive(Debug, Clone)]
@@ -204,7 +212,7 @@ pub struct PooledState<B: Backend> {
     pub beta2: B::FloatTensorPrimitive,
     pub pooled: B::FloatTensorPrimitive,
     pub at_max: B::FloatTensorPrimitive,
-    pub group: usize,
+    pub pool: Pool,
 }
 
 /// The backward on the inner backend.
@@ -425,10 +433,11 @@ impl NormalizedConvBackend for Flex {
         b: FloatTensor<Self>,
         gamma2: FloatTensor<Self>,
         beta2: FloatTensor<Self>,
-        group: usize,
+        pool: Pool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let (rows, _) = dims2(&y, "normalized_linear_max's input");
         let (cout, _) = dims2(&w, "normalized_linear_max's weight");
+        let group = pool.group;
         assert!(group > 0 && rows % group == 0, "normalized_linear_max: {rows} rows in groups of {group}");
         let (_, cin) = dims2(&y, "normalized_linear_max's input");
         let p = [values(&mean), values(&var), values(&gamma), values(&beta), values(&b), values(&gamma2), values(&beta2)];
@@ -436,7 +445,7 @@ impl NormalizedConvBackend for Flex {
         let norm = Norm { mean, var, gamma, beta, epsilon };
         let (out, m, v, extremes) = forward_blocks(&values(&y), cin, norm, &values(&w), b, Some(group));
         let [high, low] = extremes.expect("extremes were asked for");
-        let scale2 = scales(gamma2, &v, epsilon);
+        let scale2 = scales(gamma2, &v, pool.epsilon);
         let [pooled, at_max] = pool_from_extremes(&out, group, [&high, &low], [&m, &scale2, beta2]);
         (flex_tensor(pooled, [rows / group, cout]), flex_tensor(at_max, [rows / group, cout]), flex_tensor(out, [rows, cout]), flex_vector(m), flex_vector(v))
     }
@@ -462,10 +471,10 @@ impl NormalizedConvBackward for Flex {
         let (pooled, at_max, g) = (values(&s.pooled), values(&s.at_max), values(&g));
         // the pooled BatchNorm's sums (over the pooled values only), then its backward's factors
         let (sum_g, sum_gx) = channel_sums(pooled.len(), cout, |r, a, b| k_pooled_grad_sums(&at_max[r.clone()], &pooled[r.clone()], &g[r], mean2, a, b));
-        let k2 = InputGrad::new(&sum_g, &sum_gx, rows, gamma2, var2, c.epsilon);
-        let scale2 = scales(gamma2, var2, c.epsilon);
+        let k2 = InputGrad::new(&sum_g, &sum_gx, rows, gamma2, var2, s.pool.epsilon);
+        let scale2 = scales(gamma2, var2, s.pool.epsilon);
         let out = values(&s.out);
-        let source = OutputGrad::Pooled(PooledGrad { y: &out, group: s.group, pooled: &pooled, g: &g, factors: [mean2, &scale2, beta2, &k2.k_scale, &k2.k_mean, &k2.k_proj] });
+        let source = OutputGrad::Pooled(PooledGrad { y: &out, group: s.pool.group, pooled: &pooled, g: &g, factors: [mean2, &scale2, beta2, &k2.k_scale, &k2.k_mean, &k2.k_proj] });
         let norm = Norm { mean, var, gamma, beta, epsilon: c.epsilon };
         let [dy, dgamma, dbeta, dw, db] = backward_host(&values(&c.y), cin, norm, &values(&c.w), source, cout, wanted);
         [
@@ -561,7 +570,7 @@ impl<B: NormalizedConvBackend + NormalizedConvBackward, C: CheckpointStrategy> N
         b: FloatTensor<Self>,
         gamma2: FloatTensor<Self>,
         beta2: FloatTensor<Self>,
-        group: usize,
+        pool: Pool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let (yp, yn) = y.into_parts();
         let (gp, gn) = gamma.into_parts();
@@ -573,11 +582,11 @@ impl<B: NormalizedConvBackend + NormalizedConvBackward, C: CheckpointStrategy> N
         // the statistics are state, not parents (see normalized_linear_train)
         let (mean, var) = (mean.into_parts().0, var.into_parts().0);
         let (pooled, at_max, out, m, v) =
-            B::normalized_linear_max_train(yp.clone(), mean.clone(), var.clone(), gp.clone(), bp.clone(), epsilon, wp.clone(), cp, g2p.clone(), b2p.clone(), group);
+            B::normalized_linear_max_train(yp.clone(), mean.clone(), var.clone(), gp.clone(), bp.clone(), epsilon, wp.clone(), cp, g2p.clone(), b2p.clone(), pool);
         let tracked = match NormalizedLinearMaxOp.prepare::<C>([yn, gn, bn, wn, cn, g2n, b2n]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
                 let conv = State { y: yp, mean, var, gamma: gp, beta: bp, epsilon, w: wp };
-                let state = PooledState { conv, out: out.clone(), mean2: m.clone(), var2: v.clone(), gamma2: g2p, beta2: b2p, pooled: pooled.clone(), at_max: at_max.clone(), group };
+                let state = PooledState { conv, out: out.clone(), mean2: m.clone(), var2: v.clone(), gamma2: g2p, beta2: b2p, pooled: pooled.clone(), at_max: at_max.clone(), pool };
                 prep.finish(state, pooled)
             }
             OpsKind::UnTracked(prep) => prep.finish(pooled),
@@ -623,12 +632,12 @@ impl Normalized {
     }
 
     /// [`Normalized::linear`] followed by the output's train-mode BatchNorm (`gamma2`, `beta2`,
-    /// the same `epsilon`) + ReLU and the max over each group of `group` rows, as one op: the
+    /// `pool.epsilon`) + ReLU and the max over each group of `pool.group` rows, as one op: the
     /// pooled `[rows / group, out]` and the conv output's mean and biased variance (detached,
     /// for that BatchNorm's running statistics). Only where
     /// [`crate::batch_norm_relu::supported`].
     #[allow(clippy::too_many_arguments)]
-    pub fn linear_max(&self, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f32, w: Tensor<2>, b: Tensor<1>, gamma2: Tensor<1>, beta2: Tensor<1>, group: usize) -> (Tensor<2>, Tensor<1>, Tensor<1>) {
+    pub fn linear_max(&self, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f32, w: Tensor<2>, b: Tensor<1>, gamma2: Tensor<1>, beta2: Tensor<1>, pool: Pool) -> (Tensor<2>, Tensor<1>, Tensor<1>) {
         let d = |t: Tensor<1>| t.into_dispatch();
         let (pooled, _, _, mean, var) = Dispatch::normalized_linear_max_train(
             self.y.clone().into_dispatch(),
@@ -641,7 +650,7 @@ impl Normalized {
             d(b),
             d(gamma2),
             d(beta2),
-            group,
+            pool,
         );
         (Tensor::from_dispatch(pooled), Tensor::<1>::from_dispatch(mean).detach(), Tensor::<1>::from_dispatch(var).detach())
     }
@@ -649,7 +658,7 @@ impl Normalized {
 
 #[cfg(test)]
 mod tests {
-    use super::Normalized;
+    use super::{Normalized, Pool};
     use crate::flex_host::max_rel;
     use crate::frustum_pointnet::network::batch_norm_rows;
     use burn::module::Module;
@@ -799,6 +808,8 @@ mod tests {
         let dev = Device::flex().autodiff();
         let (groups, group, real, c0, c1) = (150usize, 36usize, 30usize, 20usize, 24usize);
         let eps = 1e-5f32;
+        // the pooled BatchNorm with an epsilon of its own, so that a mix-up of the two shows
+        let eps2 = 1e-2f32;
         let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &dev);
         let t2 = |v: Vec<f32>, s: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v, s), &dev);
         let rows: Vec<i64> = (0..groups * group).map(|r| (real * (r / group) + if r % group < real { r % group } else { 0 }) as i64).collect();
@@ -821,10 +832,10 @@ mod tests {
             let beta2 = t1(values(c1, 27, -3.0, 0.3)).require_grad();
             let map = Normalized::of(x.clone().select(0, idx.clone()));
             let (pooled, mean2, var2) = if fused {
-                map.linear_max(gamma.clone(), beta.clone(), eps, w.clone(), b.clone(), gamma2.clone(), beta2.clone(), group)
+                map.linear_max(gamma.clone(), beta.clone(), eps, w.clone(), b.clone(), gamma2.clone(), beta2.clone(), Pool { group, epsilon: eps2 })
             } else {
                 let conv = map.linear(gamma.clone(), beta.clone(), eps, w.clone(), b.clone());
-                let pooled = crate::batch_norm_relu::batch_norm_relu_max_given(conv.y, conv.mean.clone(), conv.var.clone(), gamma2.clone(), beta2.clone(), eps, group);
+                let pooled = crate::batch_norm_relu::batch_norm_relu_max_given(conv.y, conv.mean.clone(), conv.var.clone(), gamma2.clone(), beta2.clone(), eps2, group);
                 (pooled, conv.mean, conv.var)
             };
             let grads = (pooled.clone() * g.clone()).sum().backward();

@@ -286,13 +286,8 @@ fn fused_mlp_pool(layers: &[ConvBn2d], mut map: Normalized, ns: usize) -> Tensor
     }
     let ((w, b), [m, c]) = (conv_weights(&last.conv), map.y.dims());
     let (bn, bn2) = (&before.bn, &last.bn);
-    if bn.epsilon != bn2.epsilon {
-        // one op takes one epsilon for both BatchNorms: two ops where they differ
-        let next = map.linear(bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, w, b);
-        update_running_stats(bn, map.mean, map.var, m, c);
-        return fused_mlp_pool(std::slice::from_ref(last), next, ns);
-    }
-    let (pooled, mean2, var2) = map.linear_max(bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, w, b, bn2.gamma.val(), bn2.beta.val(), ns);
+    let pool = crate::normalized_conv::Pool { group: ns, epsilon: bn2.epsilon as f32 };
+    let (pooled, mean2, var2) = map.linear_max(bn.gamma.val(), bn.beta.val(), bn.epsilon as f32, w, b, bn2.gamma.val(), bn2.beta.val(), pool);
     update_running_stats(bn, map.mean, map.var, m, c);
     update_running_stats(bn2, mean2, var2, m, bn2.gamma.dims()[0]);
     pooled
