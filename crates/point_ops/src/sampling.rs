@@ -46,6 +46,8 @@
 //! and NaNs (which CUDA's `fminf`/`fmaxf` and WGSL's `min`/`max` treat differently) never arise.
 //! Invalid inputs are a [`SamplingError`] (the same one from every twin), never a panic.
 
+use rayon::prelude::*;
+
 /// The largest coordinate magnitude accepted: squared distances of such points stay finite.
 pub const MAX_COORD: f32 = 1e18;
 /// The most samples one farthest point sampling call may ask for (per batch element): with
@@ -223,25 +225,29 @@ pub fn check_three_nn(unknown: &[[f32; 3]], known: &[[f32; 3]], batch: usize) ->
     Ok((n, m))
 }
 
-/// Single-threaded CPU twin, following mmcv's kernels step by step (FPS: thread by thread).
+/// CPU twin, following mmcv's kernels step by step (FPS: thread by thread). Batch elements
+/// (FPS), centres (ball query) and query points (three NN) run in parallel on rayon's pool, each
+/// exactly as the kernel computes it, so the results do not depend on the thread count.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct CpuSamplingOps;
+
+/// Centres or query points per parallel task (each scans up to a whole cloud).
+const POINTS_PER_TASK: usize = 64;
 
 impl SamplingOps for CpuSamplingOps {
     fn furthest_point_sample(&self, points: &[[f32; 3]], batch: usize, npoint: usize) -> Result<Vec<u32>, SamplingError> {
         let n = check_fps(points, batch, npoint)?;
-        let mut out = Vec::with_capacity(batch * npoint);
         if npoint == 0 || batch == 0 {
-            return Ok(out);
+            return Ok(Vec::new());
         }
         let t = fps_block_size(n);
-        let mut temp = vec![FPS_INIT_DIST; n];
-        let (mut best, mut besti) = (vec![0f32; t], vec![0u32; t]);
-        for cloud in points.chunks_exact(n) {
+        let mut out = vec![0u32; batch * npoint];
+        let scratch = || (vec![FPS_INIT_DIST; n], vec![0f32; t], vec![0u32; t]);
+        out.par_chunks_mut(npoint).zip(points.par_chunks_exact(n)).for_each_init(scratch, |(temp, best, besti), (chosen, cloud)| {
             temp.fill(FPS_INIT_DIST);
             let mut old = 0usize;
-            out.push(0);
-            for _ in 1..npoint {
+            chosen[0] = 0;
+            for slot in chosen[1..].iter_mut() {
                 let p = cloud[old];
                 // Each of the block's threads: its first strict maximum over k = tid + r*t.
                 for tid in 0..t {
@@ -271,9 +277,9 @@ impl SamplingOps for CpuSamplingOps {
                     h /= 2;
                 }
                 old = besti[0] as usize;
-                out.push(old as u32);
+                *slot = old as u32;
             }
-        }
+        });
         Ok(out)
     }
 
@@ -289,10 +295,9 @@ impl SamplingOps for CpuSamplingOps {
         let (n, m) = check_ball_query(points, centres, batch, min_radius, max_radius, nsample)?;
         let (min_r2, max_r2) = (min_radius * min_radius, max_radius * max_radius);
         let mut out = vec![0u32; centres.len() * nsample];
-        for (i, c) in centres.iter().enumerate() {
+        out.par_chunks_mut(nsample).zip(centres.par_iter()).enumerate().with_min_len(POINTS_PER_TASK).for_each(|(i, (slots, c))| {
             let b = i.checked_div(m).unwrap_or(0);
             let cloud = &points[b * n..(b + 1) * n];
-            let slots = &mut out[i * nsample..(i + 1) * nsample];
             let mut cnt = 0;
             for (k, p) in cloud.iter().enumerate() {
                 let d2 = dist2(*c, *p);
@@ -307,35 +312,36 @@ impl SamplingOps for CpuSamplingOps {
                     }
                 }
             }
-        }
+        });
         Ok(out)
     }
 
     fn three_nn(&self, unknown: &[[f32; 3]], known: &[[f32; 3]], batch: usize) -> Result<(Vec<[f32; 3]>, Vec<[u32; 3]>), SamplingError> {
         let (n, m) = check_three_nn(unknown, known, batch)?;
-        let mut dists = Vec::with_capacity(unknown.len());
-        let mut idx = Vec::with_capacity(unknown.len());
-        for (i, u) in unknown.iter().enumerate() {
-            let b = i.checked_div(n).unwrap_or(0);
-            let cloud = &known[b * m..(b + 1) * m];
-            let (mut d, mut id) = ([f32::INFINITY; 3], [0u32; 3]);
-            for (k, p) in cloud.iter().enumerate() {
-                let v = dist2(*u, *p);
-                let k = k as u32;
-                if v < d[0] {
-                    d = [v, d[0], d[1]];
-                    id = [k, id[0], id[1]];
-                } else if v < d[1] {
-                    d = [d[0], v, d[1]];
-                    id = [id[0], k, id[1]];
-                } else if v < d[2] {
-                    d[2] = v;
-                    id[2] = k;
+        Ok(unknown
+            .par_iter()
+            .enumerate()
+            .with_min_len(POINTS_PER_TASK)
+            .map(|(i, u)| {
+                let b = i.checked_div(n).unwrap_or(0);
+                let cloud = &known[b * m..(b + 1) * m];
+                let (mut d, mut id) = ([f32::INFINITY; 3], [0u32; 3]);
+                for (k, p) in cloud.iter().enumerate() {
+                    let v = dist2(*u, *p);
+                    let k = k as u32;
+                    if v < d[0] {
+                        d = [v, d[0], d[1]];
+                        id = [k, id[0], id[1]];
+                    } else if v < d[1] {
+                        d = [d[0], v, d[1]];
+                        id = [id[0], k, id[1]];
+                    } else if v < d[2] {
+                        d[2] = v;
+                        id[2] = k;
+                    }
                 }
-            }
-            dists.push(d);
-            idx.push(id);
-        }
-        Ok((dists, idx))
+                (d, id)
+            })
+            .unzip())
     }
 }
