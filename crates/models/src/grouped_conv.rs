@@ -39,6 +39,8 @@ use std::sync::Arc;
 /// are few: a few thousand at batch 32), summed in task order, so the result does not depend on
 /// the thread count.
 const SCATTER_TASKS: usize = 8;
+/// Values per parallel task of the sum of the scatter tasks' point gradients.
+const MERGE_CHUNK: usize = 64 * 1024;
 /// Rows per task of the forward's output pass (rounded to whole groups).
 const ROWS_PER_TASK: usize = 4096;
 
@@ -254,8 +256,15 @@ pub fn backward_host(xyz: &[f32], centres: &[f32], feats: &[f32], w: &[f32], gro
     };
     let mut parts = partials.into_iter();
     let mut total = parts.next().unwrap_or_else(new_partial);
-    for p in parts {
-        total.dp.iter_mut().zip(&p.dp).for_each(|(a, v)| *a += v);
+    let rest: Vec<Partial> = parts.collect();
+    // the points' gradient is the largest sum (points x C per task): in parallel over its
+    // elements, each summed in task order as below
+    total.dp.par_chunks_mut(MERGE_CHUNK).enumerate().for_each(|(i, out)| {
+        for p in &rest {
+            out.iter_mut().zip(&p.dp[i * MERGE_CHUNK..]).for_each(|(a, v)| *a += v);
+        }
+    });
+    for p in rest {
         total.db.iter_mut().zip(&p.db).for_each(|(a, v)| *a += v);
         for j in 0..3 {
             total.dwx[j].iter_mut().zip(&p.dwx[j]).for_each(|(a, v)| *a += v);
@@ -288,7 +297,7 @@ fn dims(xyz: &FloatTensor<Flex>, feats: &FloatTensor<Flex>, w: &FloatTensor<Flex
     let (fp, f) = dims2(feats, "grouped_conv's feats");
     let (c, win) = dims2(w, "grouped_conv's w");
     assert!(three == 3 && fp == points && win == 3 + f, "grouped_conv: xyz {points}x{three}, feats {fp}x{f}, w {c}x{win}");
-    assert!(groups.per_centre > 0 && groups.rows.iter().all(|&r| (r as usize) < points), "grouped_conv: a row index outside the points");
+    assert!(groups.per_centre > 0 && groups.rows.iter().copied().max().is_none_or(|r| (r as usize) < points), "grouped_conv: a row index outside the points");
     Dims { points, f, c }
 }
 
