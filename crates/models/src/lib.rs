@@ -15,6 +15,7 @@
 pub mod batch_norm_relu;
 pub mod cpu_engine;
 pub mod device;
+pub mod dropout;
 pub mod engine;
 pub mod faster_rcnn;
 mod flex_host;

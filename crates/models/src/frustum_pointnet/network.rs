@@ -763,7 +763,7 @@ impl FrustumPointNetNet {
         }
         let head = &self.seg_decode_head;
         let x = head.pre_seg_conv.forward(feature);
-        let seg_logits = conv1(&head.conv_seg, head.dropout.forward(x));
+        let seg_logits = conv1(&head.conv_seg, crate::dropout::dropout(&head.dropout, x));
 
         // Mask, its centroid, and the box net's points: the object draw is the host's (the
         // release's np.random.choice), so the logits come back (the forward's one read before
