@@ -288,7 +288,7 @@ fn forward_blocks(y: &[f32], cin: usize, norm: Norm<'_>, w: &[f32], b: &[f32], g
 fn pool_from_extremes(out: &[f32], group: usize, [high, low]: [&[f32]; 2], [mean, scale, beta]: [&[f32]; 3]) -> [Vec<f32>; 2] {
     let c = mean.len();
     let (mut pooled, mut at_max) = (vec![0f32; high.len()], vec![0f32; high.len()]);
-    for (q, (pr, ar)) in pooled.chunks_exact_mut(c).zip(at_max.chunks_exact_mut(c)).enumerate() {
+    pooled.par_chunks_exact_mut(c).zip(at_max.par_chunks_exact_mut(c)).enumerate().with_min_len(64).for_each(|(q, (pr, ar))| {
         let first = &out[q * group * c..(q * group + 1) * c];
         for j in 0..c {
             let x = match scale[j] {
@@ -299,7 +299,7 @@ fn pool_from_extremes(out: &[f32], group: usize, [high, low]: [&[f32]; 2], [mean
             ar[j] = x;
             pr[j] = ((x - mean[j]) * scale[j] + beta[j]).max(0.0);
         }
-    }
+    });
     [pooled, at_max]
 }
 

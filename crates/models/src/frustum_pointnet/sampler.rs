@@ -114,7 +114,7 @@ fn global_rows(local: Tensor<1, Int>, batch: usize, per: usize, n: usize) -> Ten
 
 /// [`global_rows`] of host indices, uploaded.
 pub(crate) fn host_rows(idx: &[u32], per: usize, n: usize, device: &Device) -> Tensor<1, Int> {
-    let v: Vec<i64> = idx.iter().enumerate().map(|(i, &k)| ((i / per) * n + k as usize) as i64).collect();
+    let v: Vec<i64> = idx.chunks(per.max(1)).enumerate().flat_map(|(b, ks)| ks.iter().map(move |&k| (b * n + k as usize) as i64)).collect();
     Tensor::from_data(TensorData::new(v, [idx.len()]), device)
 }
 
