@@ -17,7 +17,7 @@
 use crate::OptimConfig;
 use burn::module::{Module, ModuleMapper, Param};
 use burn::optim::GradientsParams;
-use burn::tensor::Tensor;
+use burn::tensor::{Tensor, TensorData};
 use std::collections::BTreeMap;
 
 /// The two moments of one parameter, flattened (the parameter's element order).
@@ -82,13 +82,26 @@ impl ModuleMapper for Update<'_> {
             Some(Moments { exp_avg, exp_avg_sq }) => (exp_avg, exp_avg_sq),
             None => (g.zeros_like(), g.zeros_like()),
         };
-        let decayed = flat.mul_scalar((1.0 - self.lr * c.weight_decay as f64) as f32);
-        let m = m.clone() + (g.clone() - m).mul_scalar(1.0 - b1);
-        let v = v.mul_scalar(b2) + g.clone().mul_scalar(1.0 - b2) * g;
         let bc1 = 1.0 - (b1 as f64).powi(t);
         let bc2_sqrt = (1.0 - (b2 as f64).powi(t)).sqrt();
-        let denom = v.clone().sqrt().div_scalar(bc2_sqrt as f32).add_scalar(c.epsilon);
-        let updated = decayed + m.clone().mul_scalar((-self.lr / bc1) as f32) / denom;
+        let k = Factors {
+            decay: (1.0 - self.lr * c.weight_decay as f64) as f32,
+            one_minus_b1: 1.0 - b1,
+            b2,
+            one_minus_b2: 1.0 - b2,
+            bc2_sqrt: bc2_sqrt as f32,
+            epsilon: c.epsilon,
+            step: (-self.lr / bc1) as f32,
+        };
+        let (updated, m, v) = if models::batch_norm_relu::supported(&flat.device()) {
+            update_on_host(flat, g, m, v, k)
+        } else {
+            let decayed = flat.mul_scalar(k.decay);
+            let m = m.clone() + (g.clone() - m).mul_scalar(k.one_minus_b1);
+            let v = v.mul_scalar(k.b2) + g.clone().mul_scalar(k.one_minus_b2) * g;
+            let denom = v.clone().sqrt().div_scalar(k.bc2_sqrt).add_scalar(k.epsilon);
+            (decayed + m.clone().mul_scalar(k.step) / denom, m, v)
+        };
         self.optim.state.insert(key, Moments { exp_avg: m, exp_avg_sq: v });
         let mut out = Tensor::from_inner(updated.reshape(shape));
         if require_grad {
@@ -96,6 +109,47 @@ impl ModuleMapper for Update<'_> {
         }
         Param::from_mapped_value(id, out, mapper)
     }
+}
+
+/// The update's scalars, each in f32 as PyTorch's kernels take them.
+#[derive(Clone, Copy)]
+struct Factors {
+    decay: f32,
+    one_minus_b1: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    bc2_sqrt: f32,
+    epsilon: f32,
+    step: f32,
+}
+
+/// Values per parallel task of [`update_on_host`].
+const UPDATE_CHUNK: usize = 16 * 1024;
+
+/// The update of one parameter on the CPU backend: the same f32 operations in the same order as
+/// the tensor composition, in one parallel pass over the parameter, its gradient and moments
+/// (the composition is thirteen ops, each a pass on one thread, over the 1.9M parameters).
+fn update_on_host(p: Tensor<1>, g: Tensor<1>, m: Tensor<1>, v: Tensor<1>, k: Factors) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
+    use rayon::prelude::*;
+    let device = p.device();
+    let host = |t: Tensor<1>| -> Vec<f32> { t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 values") };
+    let (mut p, g, mut m, mut v) = (host(p), host(g), host(m), host(v));
+    let n = p.len();
+    p.par_chunks_mut(UPDATE_CHUNK)
+        .zip(m.par_chunks_mut(UPDATE_CHUNK))
+        .zip(v.par_chunks_mut(UPDATE_CHUNK))
+        .zip(g.par_chunks(UPDATE_CHUNK))
+        .for_each(|(((p, m), v), g)| {
+            for i in 0..p.len() {
+                let decayed = p[i] * k.decay;
+                m[i] += (g[i] - m[i]) * k.one_minus_b1;
+                v[i] = v[i] * k.b2 + (g[i] * k.one_minus_b2) * g[i];
+                let denom = v[i].sqrt() / k.bc2_sqrt + k.epsilon;
+                p[i] = decayed + (m[i] * k.step) / denom;
+            }
+        });
+    let back = |values: Vec<f32>| Tensor::<1>::from_data(TensorData::new(values, [n]), &device);
+    (back(p), back(m), back(v))
 }
 
 #[cfg(test)]
