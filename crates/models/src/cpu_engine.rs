@@ -210,30 +210,34 @@ unsafe fn product((m, n, k): (usize, usize, usize), dst: *mut f32, rs: usize, ac
     }
 }
 
-/// Rows per block of [`transposed_product`].
-const PRODUCT_BLOCK_ROWS: usize = 32768;
+/// Most blocks of [`transposed_product`], and the fewest rows a block takes.
+const PRODUCT_BLOCKS: usize = 16;
+const PRODUCT_MIN_ROWS: usize = 1024;
 
 /// `a^T b` (`[p, q]`) of `a` `[rows, p]` and `b` `[rows, q]`, both row-major: a weight gradient
 /// (`g^T x`). `gemm` spreads its threads over the output, which is small here (at most a few
-/// hundred thousand values) while the sum runs over up to 0.5M rows, and measured 40-90 GFLOP/s
-/// so on two cores against 70-135 for one product per thread. So the rows are cut into blocks,
-/// each block's product on one thread, and the blocks' products summed in block order (the same
-/// result on any number of threads).
+/// hundred thousand values) while the sum runs over up to 0.5M rows: it measured 40-90 GFLOP/s
+/// on two cores against 70-135 for one product per thread, and ran outputs of a few ten
+/// thousand values (the localizer's T-Net and FP layers, 1-4 thousand rows) on one thread. So
+/// the rows are cut into at most 16 blocks of at least 1024 rows, each block's product on one
+/// thread, and the blocks' products summed in block order (the cut depends on `rows` only: the
+/// same result on any number of threads).
 pub(crate) fn transposed_product(a: &[f32], b: &[f32], rows: usize, p: usize, q: usize) -> Vec<f32> {
-    let product = |a: &[f32], b: &[f32], n: usize, par: Parallelism| {
+    let product = |a: &[f32], b: &[f32], n: usize| {
         let mut out = vec![0f32; p * q];
         // a^T (p x rows): element (i, r) at r * p + i
-        matmul((p, q, n), &mut out, View::rows(0, q), false, a, View { off: 0, rs: 1, cs: p }, b, View::rows(0, q), par);
+        matmul((p, q, n), &mut out, View::rows(0, q), false, a, View { off: 0, rs: 1, cs: p }, b, View::rows(0, q), Parallelism::None);
         out
     };
-    if rows <= PRODUCT_BLOCK_ROWS || p == 0 || q == 0 {
-        return product(a, b, rows, Parallelism::Rayon(0));
+    let block = rows.div_ceil(PRODUCT_BLOCKS).max(PRODUCT_MIN_ROWS);
+    if rows <= block || p == 0 || q == 0 {
+        return product(a, b, rows);
     }
-    let blocks: Vec<Vec<f32>> = (0..rows.div_ceil(PRODUCT_BLOCK_ROWS))
+    let blocks: Vec<Vec<f32>> = (0..rows.div_ceil(block))
         .into_par_iter()
         .map(|k| {
-            let (r0, r1) = (k * PRODUCT_BLOCK_ROWS, ((k + 1) * PRODUCT_BLOCK_ROWS).min(rows));
-            product(&a[r0 * p..r1 * p], &b[r0 * q..r1 * q], r1 - r0, Parallelism::None)
+            let (r0, r1) = (k * block, ((k + 1) * block).min(rows));
+            product(&a[r0 * p..r1 * p], &b[r0 * q..r1 * q], r1 - r0)
         })
         .collect();
     let mut blocks = blocks.into_iter();

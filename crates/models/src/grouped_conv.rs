@@ -19,7 +19,7 @@
 //! [`crate::frustum_pointnet::network`].
 
 use crate::batch_norm_relu::Moments;
-use crate::cpu_engine::{matmul, View};
+use crate::cpu_engine::{matmul, transposed_product, View};
 use crate::normalized_conv::Normalized;
 use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
 use crate::simd::kernel;
@@ -278,13 +278,12 @@ pub fn backward_host(xyz: &[f32], centres: &[f32], feats: &[f32], w: &[f32], gro
         out
     });
     let dw = wanted.w.then(|| {
-        let mut dw = vec![0f32; d.c * (3 + d.f)];
-        // dWf = dp^T feats: (C x points)(points x f), dp^T's element (o, p) at p * C + o
-        matmul((d.c, d.f, d.points), &mut dw, View::rows(3, 3 + d.f), false, &total.dp, View { off: 0, rs: 1, cs: d.c }, feats, View::rows(0, d.f), Parallelism::Rayon(0));
+        // dWf = dp^T feats: (C x points)(points x f)
+        let dwf = transposed_product(&total.dp, feats, d.points, d.c, d.f);
+        let mut dw = Vec::with_capacity(d.c * (3 + d.f));
         for o in 0..d.c {
-            for j in 0..3 {
-                dw[o * (3 + d.f) + j] = total.dwx[j][o] as f32;
-            }
+            dw.extend((0..3).map(|j| total.dwx[j][o] as f32));
+            dw.extend_from_slice(&dwf[o * d.f..(o + 1) * d.f]);
         }
         dw
     });
