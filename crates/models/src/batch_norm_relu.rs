@@ -34,8 +34,9 @@ use crate::simd::kernel;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-/// Rows per task of the parallel passes.
-pub(crate) const ROWS_PER_TASK: usize = 4096;
+/// Rows per task of the parallel passes: small enough that the localizer's maps of a few
+/// thousand rows (T-Net, FP layers, segmentation head) are cut into several tasks.
+pub(crate) const ROWS_PER_TASK: usize = 1024;
 
 #[backend_extension(Flex, Autodiff)]
 pub trait BatchNormReluBackend: Backend {

@@ -29,7 +29,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 /// Rows per task of the bias gradient's sums.
-const ROWS_PER_TASK: usize = 4096;
+const ROWS_PER_TASK: usize = 1024;
 
 #[backend_extension(Flex, Autodiff)]
 pub trait PointwiseBackend: Backend {
