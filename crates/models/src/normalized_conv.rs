@@ -8,7 +8,7 @@
 //! read once more for its statistics; backward, the input gradient of the conv is written and
 //! read twice by BatchNorm's two passes. These maps are the step's largest (0.5M rows x 96 and
 //! x 128 at the release's batch 32), and the passes over them ran at memory speed, about a
-//! quarter of a step. Here the work goes by blocks of rows small enough to stay in a core's
+//! quarter of a step. Here the work goes by blocks of rows small enough to stay in the
 //! cache: forward, each block is rectified into a scratch buffer, multiplied, and its output's
 //! moments taken while it is still in cache (the next op gets the statistics with the map);
 //! backward, each block is rectified again for the weight gradient, the conv's input gradient
@@ -51,9 +51,11 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-/// Values per map of one block (its input or its output): 256 KiB, so that a block's input,
-/// rectified input and output fit a core's L2 cache together.
-const BLOCK_VALUES: usize = 64 * 1024;
+/// Values per map of one block (its input or its output): 1 MiB. A block's input, rectified
+/// input and output then outgrow a core's L2 (1 MiB on the AVX-512 EPYC measured) but stay in
+/// the shared L3, and the fewer, larger products pack each weight fewer times: a training step
+/// measured 1.5% faster than with 64 Ki values (blocks that fit L2), and 32 Ki 3% slower.
+const BLOCK_VALUES: usize = 256 * 1024;
 /// The work is cut into this many tasks (fewer for small maps): partial sums per task, merged
 /// in task order.
 const TASKS: usize = 16;
