@@ -220,24 +220,26 @@ const PRODUCT_MIN_ROWS: usize = 1024;
 /// on two cores against 70-135 for one product per thread, and ran outputs of a few ten
 /// thousand values (the localizer's T-Net and FP layers, 1-4 thousand rows) on one thread. So
 /// the rows are cut into at most 16 blocks of at least 1024 rows, each block's product on one
-/// thread, and the blocks' products summed in block order (the cut depends on `rows` only: the
-/// same result on any number of threads).
+/// thread (a map of one block: gemm's threads), and the blocks' products summed in block order
+/// (the cut depends on `rows` only: the same result on any number of threads).
 pub(crate) fn transposed_product(a: &[f32], b: &[f32], rows: usize, p: usize, q: usize) -> Vec<f32> {
-    let product = |a: &[f32], b: &[f32], n: usize| {
+    let product = |a: &[f32], b: &[f32], n: usize, par: Parallelism| {
         let mut out = vec![0f32; p * q];
         // a^T (p x rows): element (i, r) at r * p + i
-        matmul((p, q, n), &mut out, View::rows(0, q), false, a, View { off: 0, rs: 1, cs: p }, b, View::rows(0, q), Parallelism::None);
+        matmul((p, q, n), &mut out, View::rows(0, q), false, a, View { off: 0, rs: 1, cs: p }, b, View::rows(0, q), par);
         out
     };
     let block = rows.div_ceil(PRODUCT_BLOCKS).max(PRODUCT_MIN_ROWS);
     if rows <= block || p == 0 || q == 0 {
-        return product(a, b, rows);
+        // one block: gemm's own threads over the output (on many cores, the wide outputs of
+        // short maps still spread)
+        return product(a, b, rows, Parallelism::Rayon(0));
     }
     let blocks: Vec<Vec<f32>> = (0..rows.div_ceil(block))
         .into_par_iter()
         .map(|k| {
             let (r0, r1) = (k * block, ((k + 1) * block).min(rows));
-            product(&a[r0 * p..r1 * p], &b[r0 * q..r1 * q], r1 - r0)
+            product(&a[r0 * p..r1 * p], &b[r0 * q..r1 * q], r1 - r0, Parallelism::None)
         })
         .collect();
     let mut blocks = blocks.into_iter();

@@ -4,8 +4,9 @@
 //! generator, on one thread, then multiplies and scales in two more passes. The localizer's
 //! segmentation head drops a `[batch * n, 128]` map every training step, and that draw alone
 //! took about 5 ms of a step on one core while the other waited. On flex the mask here is drawn
-//! in fixed chunks, each from its own generator seeded from one draw of the device's generator,
-//! so a seeded device gives the same masks on any number of threads; its values are already
+//! in fixed chunks, each from its own generator seeded from a 64-bit seed made of two draws of
+//! the device's generator, so a seeded device gives the same masks on any number of threads
+//! (not Burn's masks: those take one draw per element); its values are already
 //! `0` or `1 / (1 - p)` (the same products as Burn's `x * mask * (1 / (1 - p))`, whose middle
 //! factor is exactly 0 or 1), applied in one multiplication. Other devices keep Burn's layer.
 

@@ -8,8 +8,9 @@
 //! writes the bias rows and accumulates the product onto them in place; the backward is the two
 //! products of the gradient (`dx = g W`, `dW = g^T x`, into zero-filled buffers) and the bias
 //! gradient's column sums (f64), each only where its parent needs it (a layer without a bias
-//! passes a constant zero one). Products go through [`crate::cpu_engine::matmul`]
-//! (the `gemm` crate, all threads).
+//! passes a constant zero one). Products go through [`crate::cpu_engine::matmul`] (the `gemm`
+//! crate, all threads), the weight gradient through [`crate::cpu_engine::transposed_product`]
+//! (row blocks, one thread each).
 //!
 //! The op is a Burn backend extension on flex and on autodiff-over-flex, like
 //! [`crate::batch_norm_relu`]; other devices keep the composition in
