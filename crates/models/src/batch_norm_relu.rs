@@ -28,7 +28,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::autodiff::Autodiff;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{AutodiffBackend, Backend, Dispatch, Flex, backend_extension};
-use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
+use crate::flex_host::{dims2, flex_tensor, flex_vector, grouped_dims, register_parents, values};
 use burn::tensor::{Device, Tensor};
 use crate::simd::kernel;
 use rayon::prelude::*;
@@ -601,8 +601,7 @@ impl BatchNormReluBackend for Flex {
         epsilon: f32,
         group: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let (m, c) = dims2(&x, "batch_norm_relu_max's input");
-        assert!(group > 0 && m % group == 0, "batch_norm_relu_max: {m} rows in groups of {group}");
+        let (m, c) = grouped_dims(&x, group, "batch_norm_relu_max's input");
         let [pooled, at_max, mean, var] = max_forward_host(&values(&x), c, group, &values(&gamma), &values(&beta), epsilon);
         (flex_tensor(pooled, [m / group, c]), flex_tensor(at_max, [m / group, c]), flex_vector(mean), flex_vector(var))
     }
@@ -616,8 +615,7 @@ impl BatchNormReluBackend for Flex {
         epsilon: f32,
         group: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        let (m, c) = dims2(&x, "batch_norm_relu_max's input");
-        assert!(group > 0 && m % group == 0, "batch_norm_relu_max: {m} rows in groups of {group}");
+        let (m, c) = grouped_dims(&x, group, "batch_norm_relu_max's input");
         let params = [values(&mean), values(&var), values(&gamma), values(&beta)];
         let [pooled, at_max] = max_forward_given(&values(&x), c, group, params.each_ref().map(|t| t.as_ref()), epsilon);
         (flex_tensor(pooled, [m / group, c]), flex_tensor(at_max, [m / group, c]))
@@ -670,15 +668,7 @@ impl<B: BatchNormReluBackend + BatchNormReluBackward> Backward<B, 3> for BatchNo
         let grad = grads.consume::<B>(&ops.node);
         let (x, gamma, beta, mean, var, epsilon) = ops.state;
         let (dx, dgamma, dbeta) = B::batch_norm_relu_train_backward(x, gamma, beta, mean, var, epsilon, grad);
-        if let Some(node) = node_x {
-            grads.register::<B>(node.id, dx);
-        }
-        if let Some(node) = node_gamma {
-            grads.register::<B>(node.id, dgamma);
-        }
-        if let Some(node) = node_beta {
-            grads.register::<B>(node.id, dbeta);
-        }
+        register_parents::<B, 3>(grads, [node_x, node_gamma, node_beta].map(|p| p.map(|n| n.id)), [Some(dx), Some(dgamma), Some(dbeta)]);
     }
 }
 
@@ -758,11 +748,7 @@ impl<B: BatchNormReluBackend + BatchNormReluBackward> Backward<B, 3> for BatchNo
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let grad = grads.consume::<B>(&ops.node);
         let (dx, dgamma, dbeta) = B::batch_norm_relu_max_train_backward(ops.state, grad);
-        for (node, g) in ops.parents.into_iter().zip([dx, dgamma, dbeta]) {
-            if let Some(node) = node {
-                grads.register::<B>(node.id, g);
-            }
-        }
+        register_parents::<B, 3>(grads, ops.parents.map(|p| p.map(|n| n.id)), [Some(dx), Some(dgamma), Some(dbeta)]);
     }
 }
 

@@ -21,7 +21,7 @@
 use crate::batch_norm_relu::Moments;
 use crate::cpu_engine::{matmul, transposed_product, View};
 use crate::normalized_conv::Normalized;
-use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
+use crate::flex_host::{dims2, flex_tensor, flex_vector, register_parents, values};
 use crate::simd::kernel;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -353,11 +353,7 @@ impl<B: GroupedConvBackend + GroupedConvBackward> Backward<B, 5> for GroupedConv
         let wanted = Wanted { xyz: nx.is_some(), centres: nc.is_some(), feats: nf.is_some(), w: nw.is_some(), b: nb.is_some() };
         let (xyz, centres, feats, w, groups) = ops.state;
         let out = B::grouped_conv_backward(xyz, centres, feats, w, &groups, grad, wanted);
-        for (node, grad) in [nx, nc, nf, nw, nb].into_iter().zip(out) {
-            if let (Some(node), Some(grad)) = (node, grad) {
-                grads.register::<B>(node.id, grad);
-            }
-        }
+        register_parents::<B, 5>(grads, [nx, nc, nf, nw, nb].map(|p| p.map(|n| n.id)), out);
     }
 }
 

@@ -37,7 +37,7 @@ use crate::batch_norm_relu::{
     InputGrad, Moments,
 };
 use crate::cpu_engine::{matmul, matmul_uninit, View};
-use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
+use crate::flex_host::{dims2, flex_tensor, flex_vector, grouped_dims, register_parents, values};
 use crate::simd::k_column_sums;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -437,11 +437,9 @@ impl NormalizedConvBackend for Flex {
         beta2: FloatTensor<Self>,
         pool: Pool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let (rows, _) = dims2(&y, "normalized_linear_max's input");
-        let (cout, _) = dims2(&w, "normalized_linear_max's weight");
         let group = pool.group;
-        assert!(group > 0 && rows % group == 0, "normalized_linear_max: {rows} rows in groups of {group}");
-        let (_, cin) = dims2(&y, "normalized_linear_max's input");
+        let (rows, cin) = grouped_dims(&y, group, "normalized_linear_max's input");
+        let (cout, _) = dims2(&w, "normalized_linear_max's weight");
         let p = [values(&mean), values(&var), values(&gamma), values(&beta), values(&b), values(&gamma2), values(&beta2)];
         let [mean, var, gamma, beta, b, gamma2, beta2] = p.each_ref().map(|t| t.as_ref());
         let norm = Norm { mean, var, gamma, beta, epsilon };
@@ -501,11 +499,7 @@ impl<B: NormalizedConvBackend + NormalizedConvBackward> Backward<B, 7> for Norma
         let grad = grads.consume::<B>(&ops.node);
         let [y, gamma, beta, w, b, _, _] = ops.parents.each_ref().map(Option::is_some);
         let out = B::normalized_linear_max_backward(ops.state, grad, Wanted { y, gamma, beta, w, b });
-        for (node, g) in ops.parents.into_iter().zip(out) {
-            if let (Some(node), Some(g)) = (node, g) {
-                grads.register::<B>(node.id, g);
-            }
-        }
+        register_parents::<B, 7>(grads, ops.parents.map(|p| p.map(|n| n.id)), out);
     }
 }
 
@@ -519,11 +513,7 @@ impl<B: NormalizedConvBackend + NormalizedConvBackward> Backward<B, 5> for Norma
         let grad = grads.consume::<B>(&ops.node);
         let [y, gamma, beta, w, b] = ops.parents.each_ref().map(Option::is_some);
         let out = B::normalized_linear_backward(ops.state, grad, Wanted { y, gamma, beta, w, b });
-        for (node, g) in ops.parents.into_iter().zip(out) {
-            if let (Some(node), Some(g)) = (node, g) {
-                grads.register::<B>(node.id, g);
-            }
-        }
+        register_parents::<B, 5>(grads, ops.parents.map(|p| p.map(|n| n.id)), out);
     }
 }
 

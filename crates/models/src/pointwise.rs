@@ -23,7 +23,7 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::autodiff::Autodiff;
 use burn::backend::tensor::FloatTensor;
-use crate::flex_host::{dims2, flex_tensor, flex_vector, values};
+use crate::flex_host::{dims2, flex_tensor, flex_vector, register_parents, values};
 use burn::backend::{backend_extension, Backend, Dispatch, Flex, TensorMetadata};
 use burn::tensor::Tensor;
 use gemm::Parallelism;
@@ -127,11 +127,7 @@ impl<B: PointwiseBackend + PointwiseBackward> Backward<B, 3> for PointwiseOp {
         let (x, w) = ops.state;
         let wanted = Wanted { x: node_x.is_some(), w: node_w.is_some(), b: node_b.is_some() };
         let (dx, dw, db) = B::pointwise_linear_backward(x, w, grad, wanted);
-        for (node, grad) in [(node_x, dx), (node_w, dw), (node_b, db)] {
-            if let (Some(node), Some(grad)) = (node, grad) {
-                grads.register::<B>(node.id, grad);
-            }
-        }
+        register_parents::<B, 3>(grads, [node_x, node_w, node_b].map(|p| p.map(|n| n.id)), [dx, dw, db]);
     }
 }
 
